@@ -41,10 +41,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from flwr.common import log  # noqa: E402
 
-from mtf_grasp_app.data.grasp_dataset import GraspDataset  # noqa: E402
+from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_grasp_data  # noqa: E402
-from mtf_grasp_app.models import build_model, count_parameters  # noqa: E402
-from mtf_grasp_app.training import configure_threads, evaluate, grasp_loss, train_local  # noqa: E402
+from mtf_grasp_app.grasp.models import build_model, count_parameters  # noqa: E402
+from mtf_grasp_app.grasp.training import configure_threads, evaluate, grasp_loss, train_local  # noqa: E402
 
 DEFAULT_MODELS = ("ggcnn", "grconvnet", "equivariant")
 

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 from flwr.app import ArrayRecord
 
-from mtf_grasp_app.config import load_settings
-from mtf_grasp_app.data.grasp_dataset import GraspDataset
-from mtf_grasp_app.launch import read_run_config_args, simulate
-from mtf_grasp_app.robot import evaluate_arrays, load_robot_data, new_model, train_robot
-from mtf_grasp_app.training import configure_threads
+from mtf_grasp_app.settings import load_settings
+from mtf_grasp_app.data.dataset import GraspDataset
+from mtf_grasp_app.commands.flower_processes import read_run_config_args, simulate
+from mtf_grasp_app.federation.robot import evaluate_arrays, load_robot_data, new_model, train_robot
+from mtf_grasp_app.grasp.training import configure_threads
 from strategies.aggregation import weighted_average
 from strategies.ranking import RobotReport, rank_robots
 

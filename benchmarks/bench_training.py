@@ -36,8 +36,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mtf_grasp_app.models import MODEL_NAMES, build_model  # noqa: E402
-from mtf_grasp_app.training import grasp_loss  # noqa: E402
+from mtf_grasp_app.grasp.models import MODEL_NAMES, build_model  # noqa: E402
+from mtf_grasp_app.grasp.training import grasp_loss  # noqa: E402
 
 
 def training_throughput(

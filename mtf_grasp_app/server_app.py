@@ -15,12 +15,12 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
 from flwr.common import log
 from flwr.serverapp import Grid, ServerApp
 
-from mtf_grasp_app.config import ConfigError, RunSettings, load_settings
-from mtf_grasp_app.data.grasp_dataset import GraspDataset
+from mtf_grasp_app.settings import ConfigError, RunSettings, load_settings
+from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import load_grasp_data
-from mtf_grasp_app.models import count_parameters
-from mtf_grasp_app.results import RunRecorder, load_checkpoint, run_directory
-from mtf_grasp_app.robot import evaluate_arrays, new_model
+from mtf_grasp_app.grasp.models import count_parameters
+from mtf_grasp_app.federation.results import RunRecorder, load_checkpoint, run_directory
+from mtf_grasp_app.federation.robot import evaluate_arrays, new_model
 from strategies import MTFGrasp
 from strategies.metering import MeteredGrid
 from strategies.mtf_grasp import NotEnoughUpdates

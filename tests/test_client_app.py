@@ -9,8 +9,8 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, RecordDict
 from flwr.serverapp.strategy import FedAvg
 
 from mtf_grasp_app.client_app import app as client_app
-from mtf_grasp_app.config import load_settings
-from mtf_grasp_app.robot import new_model
+from mtf_grasp_app.settings import load_settings
+from mtf_grasp_app.federation.robot import new_model
 from strategies import FedNova, LocalGrid, MTFGrasp
 
 N = 4
@@ -114,7 +114,7 @@ def test_evaluate_local_model_after_training(tiny_synthetic):
 def test_robots_with_own_folders_and_no_partition_id_draw_their_own_seeds(tiny_synthetic, tmp_path):
     import shutil
 
-    from mtf_grasp_app.robot import load_robot_data
+    from mtf_grasp_app.federation.robot import load_robot_data
 
     settings = load_settings(run_config(tiny_synthetic))
     first, second = (shutil.copytree(tiny_synthetic, tmp_path / name) for name in ("robot-a", "robot-b"))

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from mtf_grasp_app.deploy import processes_of
-from mtf_grasp_app.launch import simulate
+from mtf_grasp_app.commands.deploy_local import processes_of
+from mtf_grasp_app.commands.flower_processes import simulate
 
 pytestmark = pytest.mark.slow
 

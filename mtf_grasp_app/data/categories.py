@@ -29,7 +29,7 @@ from pathlib import Path
 
 from flwr.common import log
 
-from mtf_grasp_app.data.records import SampleRecord
+from mtf_grasp_app.data.samples import SampleRecord
 
 __all__ = [
     "KEYWORD_CLASSES",

@@ -23,7 +23,7 @@ import numpy as np
 from flwr.common import log
 
 from mtf_grasp_app.data.categories import object_ids_from_z_txt
-from mtf_grasp_app.data.records import SampleRecord
+from mtf_grasp_app.data.samples import SampleRecord
 
 __all__ = ["read_cornell", "read_rectangles"]
 

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from flwr.common import log
 
-from mtf_grasp_app.data.records import SampleRecord
+from mtf_grasp_app.data.samples import SampleRecord
 
 __all__ = [
     "CORNELL_IMAGE_SHAPE",

@@ -9,7 +9,7 @@ Layout read (see ``docs/data.md``)::
     root/<shapenet-id>/<k>_<shapenet-id>_grasps.txt          x;y;theta_deg;opening;jaw per line
 
 ``x`` is the column, ``y`` the row, ``theta`` in degrees measured with the image's downward y axis,
-i.e. clockwise on screen; our :class:`~mtf_grasp_app.grasp.Grasp` angle is counter-clockwise on
+i.e. clockwise on screen; our :class:`~mtf_grasp_app.grasp.geometry.Grasp` angle is counter-clockwise on
 screen, hence ``angle = -radians(theta)``. ``opening`` is the gripper opening (our ``length``),
 ``jaw`` the jaw size (our ``width``). Each (x, y, theta, opening) appears once per jaw size; every
 line is kept as its own ground-truth rectangle.
@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 from flwr.common import log
 
-from mtf_grasp_app.data.records import SampleRecord
-from mtf_grasp_app.grasp import Grasp, wrap_angle
+from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
 
 __all__ = ["jacquard_line_to_grasp", "read_jacquard", "read_jacquard_grasps"]
 

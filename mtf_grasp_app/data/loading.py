@@ -30,7 +30,7 @@ from pathlib import Path
 from flwr.common import log
 
 from mtf_grasp_app.data.preprocess import PreparedDataset, prepare
-from mtf_grasp_app.data.records import SampleRecord
+from mtf_grasp_app.data.samples import SampleRecord
 from mtf_grasp_app.data.splits import SPLITS, split_indices
 
 __all__ = ["DATASETS", "GraspData", "clear_loaded", "load_grasp_data"]

@@ -12,7 +12,7 @@ Pipeline (GG-CNN / GR-ConvNet semantics, see ``grasp-data.md``):
 * Input = ``(4, S, S)`` float32, channel 0 depth, 1..3 RGB.
 
 Rectangles are mapped into model-input pixels with the same crop and scale. Pixel centres sit at
-integer coordinates (OpenCV's convention, also used by :func:`mtf_grasp_app.targets.render_targets`),
+integer coordinates (OpenCV's convention, also used by :func:`mtf_grasp_app.grasp.targets.render_targets`),
 so a point ``p`` of the original image goes to ``(p - offset + 0.5) * scale - 0.5``.
 
 Prepared samples are cached under ``cache_dir()/prepared/<key>/``; the key hashes a fingerprint of
@@ -41,8 +41,8 @@ import cv2
 import numpy as np
 from flwr.common import log
 
-from mtf_grasp_app.data.records import SampleRecord
-from mtf_grasp_app.paths import cache_dir
+from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.paths import cache_dir
 
 __all__ = [
     "FORMAT_VERSION",

@@ -54,8 +54,8 @@ from mtf_grasp_app.data.categories import (
     class_count_table,
     write_categories_csv,
 )
-from mtf_grasp_app.grasp import Grasp
-from mtf_grasp_app.paths import cache_dir
+from mtf_grasp_app.grasp.geometry import Grasp
+from mtf_grasp_app.data.paths import cache_dir
 
 __all__ = [
     "GENERATOR_VERSION",
@@ -690,7 +690,7 @@ class SyntheticView:
     mask : np.ndarray
         ``(480, 640)`` bool, the object's pixels.
     positives, negatives : np.ndarray
-        Rectangles ``(N, 4, 2)`` float64 (corner order of :mod:`mtf_grasp_app.grasp`).
+        Rectangles ``(N, 4, 2)`` float64 (corner order of :mod:`mtf_grasp_app.grasp.geometry`).
     image_id : int
         Cornell-style number (file ``pcd%04d``).
     object_id : int
@@ -1142,7 +1142,7 @@ def ensure_synthetic(seed: int = 0, root: Path | None = None) -> Path:
     seed : int
         Seed of the dataset.
     root : Path, optional
-        Cache root; default :func:`mtf_grasp_app.paths.cache_dir`.
+        Cache root; default :func:`mtf_grasp_app.data.paths.cache_dir`.
 
     Returns
     -------

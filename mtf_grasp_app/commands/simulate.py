@@ -1,0 +1,26 @@
+"""``mtf-grasp simulate``: the app in Flower's simulation engine, every process stopped afterwards."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mtf_grasp_app.commands.flower_processes import add_run_config_option, read_run_config_args, simulate
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    """``mtf-grasp simulate``."""
+    add_run_config_option(parser)
+    parser.add_argument("--num-robots", type=int, default=7, help="simulated SuperNodes (default 7)")
+    parser.add_argument("--cpus-per-robot", type=int, default=1,
+                        help="CPUs per ClientApp actor (default 1: two robots train at once on 2 cores)")
+    parser.add_argument("--work-dir", type=Path, default=None, help="folder for Flower's home and logs")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run and report; exit status 1 unless the run finished completed."""
+    values = read_run_config_args(args.run_config)
+    values.setdefault("min-robots", args.num_robots)
+    status, work_dir = simulate(values, args.num_robots, args.cpus_per_robot, args.work_dir)
+    print(f"run status: {status} (Flower logs: {work_dir})")
+    return 0 if status == "finished:completed" else 1

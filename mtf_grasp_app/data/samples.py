@@ -1,0 +1,45 @@
+"""What a dataset reader produces: one :class:`SampleRecord` per annotated image.
+
+Records are light (paths and rectangles); pixels are read only by :func:`load_images`, so a reader
+can index a whole dataset without holding its images in memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["SampleRecord"]
+
+
+@dataclass(frozen=True)
+class SampleRecord:
+    """One annotated RGB-D grasp image on disk.
+
+    Attributes
+    ----------
+    sample_id : str
+        Identifier unique within the dataset, e.g. ``"pcd0100"`` (Cornell) or
+        ``"0_1a9fa4c2..."`` (Jacquard). Categories files are keyed by it.
+    rgb_path : Path
+        Colour image (PNG).
+    depth_path : Path or None
+        Depth image (float32 TIFF, metres), or None when depth comes from a point cloud.
+    grasps : np.ndarray
+        Positive grasp rectangles, ``(N, 4, 2)`` float32, ``(x, y)`` pixels, ``N >= 1``
+        (see :mod:`mtf_grasp_app.grasp.geometry` for the corner order).
+    object_id : str
+        The physical object shown; consecutive views of one object share it. Object-wise splits
+        keep every view of an object on one side.
+    pointcloud_path : Path or None
+        Cornell point cloud (PCD ASCII) used when ``depth_path`` is None.
+    """
+
+    sample_id: str
+    rgb_path: Path
+    depth_path: Path | None
+    grasps: np.ndarray = field(repr=False)
+    object_id: str
+    pointcloud_path: Path | None = None

@@ -1,0 +1,197 @@
+"""The rectangle metric ("grasp accuracy") used by every grasp-detection paper we compare with.
+
+A predicted grasp succeeds on an image when, for at least one positive ground-truth rectangle,
+
+* the IoU of the two filled rectangles is strictly greater than ``iou_threshold`` (0.25), and
+* the wrap-safe angle difference ``|((θp − θg + π/2) mod π) − π/2|`` is at most
+  ``angle_threshold`` (30°).
+
+Both conditions must hold for the *same* ground truth. IoU is computed exactly on the polygons
+(convex polygon clipping in float64), not on rasterised pixels. Accuracy is successes / images, an
+image without a prediction (no quality peak) counting as a failure.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from mtf_grasp_app.grasp.geometry import Grasp
+
+__all__ = [
+    "polygon_area",
+    "rectangle_iou",
+    "angle_difference",
+    "is_grasp_success",
+    "grasp_accuracy",
+]
+
+
+def _as_corners(rect: Grasp | np.ndarray) -> np.ndarray:
+    if isinstance(rect, Grasp):
+        return rect.corners()
+    pts = np.asarray(rect, dtype=np.float64)
+    if pts.shape != (4, 2):
+        raise ValueError(f"a rectangle must be a Grasp or corners of shape (4, 2), got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"rectangle corners must be finite, got {pts.tolist()}")
+    return pts
+
+
+def _as_angle(rect: Grasp | np.ndarray | float) -> float:
+    if isinstance(rect, Grasp):
+        return rect.angle
+    if np.ndim(rect) == 0:
+        return float(rect)
+    return Grasp.from_corners(_as_corners(rect)).angle
+
+
+def polygon_area(points: np.ndarray) -> float:
+    """Signed area of a polygon ``(n, 2)`` (shoelace formula); positive when counter-clockwise
+    in a y-up frame (clockwise on screen, where rows grow downwards)."""
+    if len(points) < 3:
+        return 0.0
+    x, y = points[:, 0], points[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _clip_convex(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """Sutherland–Hodgman: the part of convex polygon ``subject`` inside convex ``clip``.
+
+    Both polygons must have positive signed area (see :func:`polygon_area`).
+    """
+    output = subject
+    for i in range(len(clip)):
+        if len(output) == 0:
+            break
+        edge_start, edge_end = clip[i], clip[(i + 1) % len(clip)]
+        edge = edge_end - edge_start
+        # >= 0: on the inner (left) side of the edge for a positively oriented clip polygon
+        side = edge[0] * (output[:, 1] - edge_start[1]) - edge[1] * (output[:, 0] - edge_start[0])
+        kept: list[np.ndarray] = []
+        for j in range(len(output)):
+            current, following = output[j], output[(j + 1) % len(output)]
+            s_cur, s_next = side[j], side[(j + 1) % len(output)]
+            if s_cur >= 0:
+                kept.append(current)
+            if (s_cur >= 0) != (s_next >= 0):
+                t = s_cur / (s_cur - s_next)
+                kept.append(current + t * (following - current))
+        output = np.array(kept, dtype=np.float64).reshape(-1, 2)
+    return output
+
+
+def rectangle_iou(a: Grasp | np.ndarray, b: Grasp | np.ndarray) -> float:
+    """Exact intersection over union of two filled rectangles.
+
+    Parameters
+    ----------
+    a, b : Grasp or np.ndarray
+        Grasps, or corners ``(4, 2)`` in either winding order.
+
+    Returns
+    -------
+    float
+        IoU in ``[0, 1]``; 0 when both rectangles are degenerate (zero area).
+    """
+    pa, pb = _as_corners(a), _as_corners(b)
+    area_a, area_b = polygon_area(pa), polygon_area(pb)
+    if area_a < 0:
+        pa, area_a = pa[::-1], -area_a
+    if area_b < 0:
+        pb, area_b = pb[::-1], -area_b
+    if area_a == 0.0 or area_b == 0.0:
+        return 0.0
+    intersection = max(polygon_area(_clip_convex(pa, pb)), 0.0)
+    union = area_a + area_b - intersection
+    return float(min(intersection / union, 1.0)) if union > 0 else 0.0
+
+
+def angle_difference(a: Grasp | np.ndarray | float, b: Grasp | np.ndarray | float) -> float:
+    """Wrap-safe difference of two grasp angles, ``|((θa − θb + π/2) mod π) − π/2|``.
+
+    Parameters
+    ----------
+    a, b : Grasp, np.ndarray or float
+        Grasps, corners ``(4, 2)`` or angles in radians.
+
+    Returns
+    -------
+    float
+        Radians in ``[0, π/2]``; a grasp and its half turn differ by 0.
+    """
+    delta = _as_angle(a) - _as_angle(b)
+    return abs((delta + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def is_grasp_success(
+    pred: Grasp,
+    ground_truth: np.ndarray,
+    iou_threshold: float = 0.25,
+    angle_threshold: float = math.radians(30),
+) -> bool:
+    """Whether ``pred`` matches any ground-truth rectangle (IoU > threshold and angle ≤ threshold).
+
+    Parameters
+    ----------
+    pred : Grasp
+        The top-1 predicted grasp.
+    ground_truth : np.ndarray
+        Positive rectangles ``(k, 4, 2)`` in the same pixel frame as ``pred``.
+    iou_threshold : float
+        IoU must be strictly greater than this.
+    angle_threshold : float
+        Wrap-safe angle difference must be at most this (radians).
+
+    Returns
+    -------
+    bool
+    """
+    truths = np.asarray(ground_truth, dtype=np.float64)
+    if truths.ndim == 2 and truths.shape == (4, 2):
+        truths = truths[None]
+    if truths.ndim != 3 or truths.shape[1:] != (4, 2):
+        raise ValueError(f"ground_truth must have shape (k, 4, 2), got {np.shape(ground_truth)}")
+    pred_corners = pred.corners()
+    for truth in truths:
+        # the angle test is cheap: run the polygon clipping only for rectangles that pass it
+        if angle_difference(pred.angle, truth) > angle_threshold:
+            continue
+        if rectangle_iou(pred_corners, truth) > iou_threshold:
+            return True
+    return False
+
+
+def grasp_accuracy(
+    predictions: Sequence[Grasp | None],
+    ground_truths: Sequence[np.ndarray],
+    iou_threshold: float = 0.25,
+    angle_threshold: float = math.radians(30),
+) -> float:
+    """Fraction of images whose top-1 prediction succeeds (see :func:`is_grasp_success`).
+
+    Parameters
+    ----------
+    predictions : sequence of Grasp or None
+        One top-1 grasp per image; None (no quality peak) counts as a failure.
+    ground_truths : sequence of np.ndarray
+        Per image, positive rectangles ``(k, 4, 2)``.
+
+    Returns
+    -------
+    float
+        Accuracy in ``[0, 1]``.
+    """
+    if len(predictions) != len(ground_truths):
+        raise ValueError(
+            f"{len(predictions)} predictions but {len(ground_truths)} ground truths: one each per image"
+        )
+    if len(predictions) == 0:
+        raise ValueError("grasp_accuracy needs at least one image")
+    successes = sum(
+        pred is not None and is_grasp_success(pred, truth, iou_threshold, angle_threshold)
+        for pred, truth in zip(predictions, ground_truths)
+    )
+    return successes / len(predictions)

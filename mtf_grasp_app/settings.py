@@ -1,0 +1,221 @@
+"""Run configuration: the keys of ``[tool.flwr.app.config]``, their defaults and their checks.
+
+Flower passes the run config as a flat dict of kebab-case keys. :func:`load_settings` turns it into
+a typed :class:`RunSettings`, and stops before any training with a :class:`ConfigError` naming the
+key when a key is unknown or a value is invalid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+from mtf_grasp_app.grasp.models import MODEL_NAMES
+
+__all__ = ["ConfigError", "RunSettings", "STRATEGIES", "load_settings"]
+
+STRATEGIES = ("mtf-avg", "mtf-nova", "fedavg", "fednova")
+_CHOICES = {
+    "strategy": STRATEGIES,
+    "dataset": ("synthetic", "cornell", "jacquard"),
+    "partitioning": ("iid", "quantity", "class"),
+    "model": MODEL_NAMES,
+    "split": ("image-wise", "object-wise"),
+    "optimizer": ("adam", "sgd"),
+    "relay": ("client", "server"),
+    "grouping": ("balanced", "attribute"),
+    "evaluation": ("server", "robots"),
+}
+
+
+class ConfigError(ValueError):
+    """A run-config key is unknown or has an invalid value."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"run config '{key}': {message}")
+        self.key = key
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """Typed run configuration (field ``a_b`` is run-config key ``a-b``).
+
+    The defaults are the paper's schedule: 7 robots, 10 rounds, e_t = 5, e_r = 15, j = 2,
+    lambda 0.5 / 0.5.
+    """
+
+    strategy: str = "mtf-avg"
+    num_server_rounds: int = 10
+    top_epochs: int = 5
+    low_epochs: int = 15
+    local_epochs: int = 15
+    num_top: int = 2
+    lambda_dds: float = 0.5
+    lambda_dqs: float = 0.5
+    num_inner_rounds: int = 1
+    relay: str = "client"
+    grouping: str = "balanced"
+    group_attribute: str = ""
+    dataset: str = "synthetic"
+    data_dir: str = ""
+    categories: str = ""
+    split: str = "image-wise"
+    test_fraction: float = 0.1
+    partitioning: str = "quantity"
+    beta: float = 0.5
+    alpha: float = 0.5
+    model: str = "ggcnn-lite"
+    image_size: int = 96
+    crop_size: int = 224
+    batch_size: int = 8
+    lr: float = 1e-3
+    optimizer: str = "adam"
+    momentum: float = 0.0
+    augment: bool = True
+    seed: int = 0
+    output_dir: str = "outputs"
+    run_name: str = ""
+    resume_from: str = ""
+    min_robots: int = 7
+    min_updates: int = 1
+    node_timeout: float = 120.0
+    phase_timeout: float = 1800.0
+    evaluate_robots: bool = True
+    evaluation: str = "server"
+    inject_fault: str = ""
+
+    @property
+    def is_mtf(self) -> bool:
+        """Whether the strategy is one of the two multi-tier ones."""
+        return self.strategy.startswith("mtf-")
+
+    @property
+    def aggregation(self) -> str:
+        """``fedavg`` or ``fednova``, the rule of every tier."""
+        return "fednova" if self.strategy.endswith("nova") else "fedavg"
+
+    def to_run_config(self) -> dict[str, object]:
+        """The settings as kebab-case run-config keys."""
+        return {f.name.replace("_", "-"): getattr(self, f.name) for f in fields(self)}
+
+    def replace(self, **changes: object) -> RunSettings:
+        """A copy with some fields changed (validated again)."""
+        return load_settings({**self.to_run_config(), **{k.replace("_", "-"): v for k, v in changes.items()}})
+
+
+def _coerce(key: str, value: object, default: object) -> object:
+    """Convert ``value`` to the type of ``default``, or raise ConfigError naming ``key``."""
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        raise ConfigError(key, f"expected true or false, got {value!r}")
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        return int(value)
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        return float(value)
+    if not isinstance(value, str):
+        raise ConfigError(key, f"expected a string, got {value!r}")
+    return value
+
+
+def _check(s: RunSettings) -> None:
+    for key, choices in _CHOICES.items():
+        value = getattr(s, key)
+        if value not in choices:
+            raise ConfigError(key.replace("_", "-"), f"{value!r} is not one of {', '.join(choices)}")
+    positive = ("num_server_rounds", "num_top", "num_inner_rounds", "image_size", "crop_size",
+                "batch_size", "min_robots", "min_updates")
+    for key in positive:
+        if getattr(s, key) < 1:
+            raise ConfigError(key.replace("_", "-"), f"must be >= 1, got {getattr(s, key)}")
+    for key in ("top_epochs", "low_epochs", "local_epochs"):
+        if getattr(s, key) < 0:
+            raise ConfigError(key.replace("_", "-"), f"must be >= 0, got {getattr(s, key)}")
+    for key in ("beta", "alpha"):
+        if not 0.0 <= getattr(s, key) <= 1.0:
+            raise ConfigError(key, f"must be in [0, 1], got {getattr(s, key)}")
+    if not 0.0 < s.test_fraction < 1.0:
+        raise ConfigError("test-fraction", f"must be in (0, 1), got {s.test_fraction}")
+    for key in ("lambda_dds", "lambda_dqs"):
+        if getattr(s, key) < 0:
+            raise ConfigError(key.replace("_", "-"), f"must be >= 0, got {getattr(s, key)}")
+    if s.lambda_dds + s.lambda_dqs == 0:
+        raise ConfigError("lambda-dds", "lambda-dds and lambda-dqs cannot both be 0")
+    if s.lr <= 0:
+        raise ConfigError("lr", f"must be > 0, got {s.lr}")
+    if not 0.0 <= s.momentum < 1.0:
+        raise ConfigError("momentum", f"must be in [0, 1), got {s.momentum}")
+    if s.image_size % 8:
+        # every model maps a multiple of 8 back to its own size (the equivariant one pads inside)
+        raise ConfigError("image-size", f"must be a multiple of 8, got {s.image_size}")
+    if s.grouping == "attribute" and not s.group_attribute:
+        raise ConfigError("group-attribute", "grouping 'attribute' needs a node attribute name")
+    for key in ("node_timeout", "phase_timeout"):
+        if getattr(s, key) <= 0:
+            raise ConfigError(key.replace("_", "-"), f"must be > 0, got {getattr(s, key)}")
+
+
+def _check_paths(s: RunSettings) -> None:
+    """The files the server itself reads (robots check their own data where they load it)."""
+    if s.resume_from and not Path(s.resume_from).expanduser().exists():
+        raise ConfigError("resume-from", f"checkpoint {s.resume_from} does not exist")
+    if s.evaluation == "robots":
+        return  # the server reads no dataset
+    if s.dataset != "synthetic" and not s.data_dir:
+        raise ConfigError("data-dir", f"dataset {s.dataset!r} needs data-dir (the dataset folder)")
+    if s.data_dir and not Path(s.data_dir).expanduser().is_dir():
+        raise ConfigError("data-dir", f"folder {s.data_dir} does not exist")
+    if s.categories and not Path(s.categories).expanduser().is_file():
+        raise ConfigError("categories", f"file {s.categories} does not exist")
+    if s.inject_fault:
+        from mtf_grasp_app.federation.faults import parse_faults  # faults imports ConfigError from here
+
+        parse_faults(s.inject_fault)  # a malformed drill stops the run here, not in every robot
+
+
+def load_settings(run_config: Mapping[str, object], num_robots: int | None = None,
+                  check_paths: bool = True) -> RunSettings:
+    """Validate a Flower run config and return typed settings.
+
+    Parameters
+    ----------
+    run_config : mapping
+        ``context.run_config`` (kebab-case keys). Missing keys take the defaults.
+    num_robots : int, optional
+        Robots taking part, when known, to check ``num-top`` against them.
+    check_paths : bool
+        Check that the files the server reads exist (``resume-from``, and with
+        ``evaluation = "server"`` the dataset). Robots pass False: a robot reads the data its
+        node config names, and the server's paths need not exist on it.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first unknown key or invalid value.
+    """
+    defaults = RunSettings()
+    known = {f.name.replace("_", "-"): f.name for f in fields(RunSettings)}
+    values: dict[str, object] = {}
+    for key, value in run_config.items():
+        if key not in known:
+            raise ConfigError(key, f"unknown key; known keys: {', '.join(sorted(known))}")
+        name = known[key]
+        values[name] = _coerce(key, value, getattr(defaults, name))
+    settings = dataclasses.replace(defaults, **values)
+    _check(settings)
+    if check_paths:
+        _check_paths(settings)
+    if num_robots is not None:
+        if settings.is_mtf and not 1 <= settings.num_top < num_robots:
+            raise ConfigError("num-top", f"must be in [1, {num_robots - 1}] with {num_robots} robots, got {settings.num_top}")
+        if settings.partitioning == "quantity" and not 1 <= settings.num_top < num_robots:
+            raise ConfigError("num-top", f"quantity skew needs 1 <= num-top < {num_robots}, got {settings.num_top}")
+    return settings

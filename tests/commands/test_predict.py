@@ -1,0 +1,122 @@
+"""``mtf-grasp predict``: coordinates back in original pixels, drawing, real samples."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from mtf_grasp_app.commands.train_central import save_checkpoint
+from mtf_grasp_app.commands import main
+from mtf_grasp_app.data.preprocess import model_to_image
+from mtf_grasp_app.grasp.geometry import Grasp
+from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.commands.predict import draw_prediction, predict_image, read_annotations
+from mtf_grasp_app.grasp.targets import render_targets
+
+
+class _FixedMaps(nn.Module):
+    """A "model" whose output is the target maps of one known grasp, whatever the input."""
+
+    def __init__(self, grasp: Grasp, size: int) -> None:
+        super().__init__()
+        self.maps = torch.from_numpy(render_targets(grasp.corners()[None], size))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.maps[None].expand(len(x), -1, -1, -1)
+
+
+def test_predicted_grasp_is_mapped_back_to_original_pixels():
+    size, crop = 32, 64
+    rgb = np.full((120, 160, 3), 90, np.uint8)
+    depth = np.full((120, 160), 0.8, np.float32)
+    in_model = Grasp(12.0, 20.0, 0.5, 14.0, 7.0)
+    annotations = np.stack([Grasp(50.0, 70.0, 0.2, 20.0, 8.0).corners()]).astype(np.float32)
+    prediction = predict_image(_FixedMaps(in_model, size), rgb, depth, size, crop, annotations)
+
+    # crop centred on the annotations' vertex mean (50, 70): left = floor(50 - 31.5 + 0.5) = 19
+    assert prediction.crop == (19, 39, 64)
+    assert prediction.transform == (19.0, 39.0, 0.5)
+    found = prediction.model_grasp
+    assert found is not None and prediction.grasp is not None
+    x, y = model_to_image([[found.x, found.y]], prediction.transform)[0]
+    assert (prediction.grasp.x, prediction.grasp.y) == pytest.approx((x, y))
+    assert prediction.grasp.length == pytest.approx(found.length * 2)
+    assert prediction.grasp.angle == found.angle
+    # the decoded grasp sits on the rendered one (blur and peak picking move it by < 1 px)
+    assert abs(found.x - 12.0) < 1.0 and abs(found.y - 20.0) < 1.0
+    assert abs(math.degrees(found.angle) - math.degrees(0.5)) < 3.0
+    assert prediction.success is False  # far from the annotation
+    assert prediction.quality is not None and prediction.quality > 0.2
+
+    canvas = draw_prediction(rgb, prediction)
+    assert canvas.shape == (64, 64, 3)
+    assert (canvas != 90).any(axis=2).sum() > 0  # something was drawn
+
+
+def test_no_grasp_is_reported_as_none():
+    class Zeros(nn.Module):
+        def forward(self, x):
+            return torch.zeros(len(x), 4, x.shape[2], x.shape[3])
+
+    rgb = np.zeros((60, 80, 3), np.uint8)
+    depth = np.ones((60, 80), np.float32)
+    prediction = predict_image(Zeros(), rgb, depth, 16, None)
+    assert prediction.grasp is None and prediction.success is None
+    assert prediction.crop == (0, -10, 80)  # whole image, padded to a square
+    assert draw_prediction(rgb, prediction).shape == (80, 80, 3)
+
+
+def test_read_annotations_picks_the_format_by_name(tmp_path: Path):
+    cornell = tmp_path / "pcd0001cpos.txt"
+    cornell.write_text("1 2\r\n3 2\r\n3 5\r\n1 5\r\n")
+    np.testing.assert_array_equal(read_annotations(cornell), [[[1, 2], [3, 2], [3, 5], [1, 5]]])
+    jacquard = tmp_path / "0_abc_grasps.txt"
+    jacquard.write_text("10;20;0;8;4\n")
+    rect = read_annotations(jacquard)
+    assert rect.shape == (1, 4, 2)
+    assert Grasp.from_corners(rect[0]).length == pytest.approx(8.0)
+    with pytest.raises(ValueError, match="expected a Cornell cpos.txt"):
+        read_annotations(tmp_path / "grasps.json")
+
+
+@pytest.fixture()
+def untrained_checkpoint(tmp_path: Path) -> Path:
+    torch.manual_seed(0)
+    return save_checkpoint(tmp_path / "model.pt", build_model("ggcnn"), "ggcnn", 96, 224)
+
+
+def test_predict_on_a_real_cornell_sample(cornell_dir: Path, untrained_checkpoint: Path, tmp_path: Path, capsys):
+    folder = cornell_dir / "01"
+    out = tmp_path / "pred" / "pcd0100.png"
+    code = main([
+        "predict", "--checkpoint", str(untrained_checkpoint), "--rgb", str(folder / "pcd0100r.png"),
+        "--depth", str(folder / "pcd0100d.tiff"), "--annotations", str(folder / "pcd0100cpos.txt"),
+        "--out", str(out),
+    ])
+    assert code == 0
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape == (224, 224, 3)
+    printed = capsys.readouterr().out
+    assert "crop 224x224 px" in printed and f"wrote {out}" in printed
+    assert "against 4 annotated rectangles" in printed
+
+
+def test_predict_on_a_real_jacquard_view_uses_the_whole_image(jacquard_dir: Path, tmp_path: Path, capsys):
+    torch.manual_seed(0)
+    checkpoint = save_checkpoint(tmp_path / "j.pt", build_model("ggcnn"), "ggcnn", 96, None)
+    stem = jacquard_dir / "1a9fa4c269cfcc1b738e43095496b061" / "0_1a9fa4c269cfcc1b738e43095496b061"
+    out = tmp_path / "j.png"
+    code = main([
+        "predict", "--checkpoint", str(checkpoint), "--rgb", f"{stem}_RGB.png",
+        "--depth", f"{stem}_perfect_depth.tiff", "--annotations", f"{stem}_grasps.txt", "--out", str(out),
+    ])
+    assert code == 0
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape == (1024, 1024, 3)
+    assert "crop 1024x1024 px at (0, 0)" in capsys.readouterr().out

@@ -1,0 +1,197 @@
+"""`mtf-grasp report`: tables, CSV and plots from hand-made results.json files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+
+from mtf_grasp_app.commands.report import (
+    PAPER_NUMBERS,
+    format_mean_std,
+    load_results,
+    mean_std,
+    paired_gains,
+    rounds_mean,
+    table_class,
+    table_gains,
+    table_quantity,
+    table_robots,
+    table_topj,
+    write_report,
+)
+
+LOW = {"2": 0.0, "3": 0.0, "4": 0.0, "5": 0.0, "6": 0.0}
+
+
+def make_run(root, name, strategy, partitioning, seed, accuracy, *, beta=None, alpha=None, status="completed",
+             per_robot=None, num_top=2, lambdas=(0.5, 0.5), rounds=(0.2, 0.4), seconds=None, robots=7,
+             extra=None):
+    config = {"strategy": strategy, "partitioning": partitioning, "seed": seed, "beta": beta or 0.5,
+              "alpha": alpha if alpha is not None else 0.5, "num-top": num_top, "lambda-dds": lambdas[0],
+              "lambda-dqs": lambdas[1], "num-server-rounds": len(rounds), "image-size": 32, **(extra or {})}
+    tier = (lambda pid: "top" if pid < num_top else "low") if strategy.startswith("mtf") else (lambda pid: "flat")
+    results = {
+        "config": config,
+        "status": status,
+        "ranking": [{"partition-id": pid, "tier": tier(pid)} for pid in range(robots)],
+        "initial": {"accuracy": 0.0, "loss": 1.0},
+        "rounds": [{"round": i + 1, "accuracy": a, "loss": 0.1, "seconds": 2.0,
+                    "bytes": {"logical": 1000 * (i + 1), "physical": 1500 * (i + 1)}} for i, a in enumerate(rounds)],
+        "final": None if status != "completed" else {"accuracy": accuracy, "loss": 0.05,
+                                                       "per-robot-accuracy": per_robot or {}},
+    }
+    folder = root / name
+    folder.mkdir(parents=True)
+    (folder / "results.json").write_text(json.dumps(results))
+    if seconds is not None:
+        (folder / "cell.json").write_text(json.dumps({"seconds": seconds}))
+
+
+@pytest.fixture()
+def runs_dir(tmp_path):
+    root = tmp_path / "grid"
+    make_run(root, "q05-fedavg-s0", "fedavg", "quantity", 0, 0.80, beta=0.5,
+             per_robot={"0": 0.9, "1": 0.9, "2": 0.30, "3": 0.40, "4": 0.5, "5": 0.5, "6": 0.5}, seconds=100.0)
+    make_run(root, "q05-fedavg-s1", "fedavg", "quantity", 1, 0.90, beta=0.5,
+             per_robot={"0": 0.9, "1": 0.9, "2": 0.50, "3": 0.40, "4": 0.5, "5": 0.5, "6": 0.5}, seconds=120.0)
+    make_run(root, "q05-mtf-avg-s0", "mtf-avg", "quantity", 0, 0.85, beta=0.5,
+             per_robot={"0": 0.9, "1": 0.9, "2": 0.60, "3": 0.70, "4": 0.7, "5": 0.7, "6": 0.7})
+    make_run(root, "q05-mtf-avg-s1", "mtf-avg", "quantity", 1, 0.95, beta=0.5,
+             per_robot={"0": 0.9, "1": 0.9, "2": 0.70, "3": 0.70, "4": 0.7, "5": 0.7, "6": 0.7})
+    make_run(root, "q08-fedavg-s0", "fedavg", "quantity", 0, 0.60, beta=0.8)
+    make_run(root, "q08-mtf-avg-s0", "mtf-avg", "quantity", 0, 0.0, beta=0.8, status="running")
+    make_run(root, "iid-fedavg-s0", "fedavg", "iid", 0, 0.70)
+    make_run(root, "iid-mtf-avg-s0", "mtf-avg", "iid", 0, 0.75)
+    make_run(root, "a0-fedavg-s0", "fedavg", "class", 0, 0.20, alpha=0.0)
+    make_run(root, "a0-fedavg-s1", "fedavg", "class", 1, 0.40, alpha=0.0)
+    make_run(root, "a05-mtf-avg-s0", "mtf-avg", "class", 0, 0.50, alpha=0.5)
+    make_run(root, "topj-j1-s0", "mtf-avg", "quantity", 0, 0.55, beta=0.8, num_top=1, lambdas=(1.0, 0.0))
+    make_run(root, "topj-j3-s0", "mtf-avg", "quantity", 0, 0.65, beta=0.8, num_top=3, lambdas=(0.0, 1.0))
+    return root
+
+
+def test_mean_std_exact():
+    mean, std, n = mean_std([0.8, 0.9])
+    assert (mean, n) == (pytest.approx(0.85), 2)
+    assert std == pytest.approx(math.sqrt(0.005))  # sample std: sqrt(((0.05)^2 * 2) / 1)
+    assert mean_std([0.5]) == (0.5, 0.0, 1)
+    assert mean_std([float("nan"), 0.5, 0.7])[2] == 2
+    assert format_mean_std([0.8, 0.9]) == "85.0 ± 7.1"
+    assert format_mean_std([0.6, 0.6, 0.9]) == "70.0 ± 17.3"
+    assert format_mean_std([0.6]) == "60.0 (n=1)"
+    assert format_mean_std([]) == "—"
+
+
+def test_table_ii_layout_and_values(runs_dir):
+    lines = table_quantity(load_results(runs_dir)).splitlines()
+    assert lines[0] == "| Algorithm | β=0.5 (ours) | β=0.5 (paper) | β=0.8 (ours) | β=0.8 (paper) |"
+    assert lines[2] == "| FedAvg | 85.0 ± 7.1 | n/a | 60.0 (n=1) | n/a |"
+    # the running beta 0.8 mtf-avg run is left out; the topj runs (j != 2) too
+    assert lines[3] == "| MTF-Grasp-Avg | 90.0 ± 7.1 | n/a | — | n/a |"
+    assert len(lines) == 4
+
+
+def test_paper_numbers_appear_when_known(runs_dir, monkeypatch):
+    monkeypatch.setitem(PAPER_NUMBERS, ("II", "synthetic", "fedavg", 0.5), 77.25)
+    assert "| FedAvg | 85.0 ± 7.1 | 77.2 |" in table_quantity(load_results(runs_dir))
+
+
+def test_table_iii_low_level_robots(runs_dir):
+    lines = table_robots(load_results(runs_dir)).splitlines()
+    assert lines[0] == ("| Robot | β=0.5 FedAvg (ours) | β=0.5 FedAvg (paper) | β=0.5 MTF-Grasp-Avg (ours) | "
+                        "β=0.5 MTF-Grasp-Avg (paper) | β=0.8 FedAvg (ours) | β=0.8 FedAvg (paper) | "
+                        "β=0.8 MTF-Grasp-Avg (ours) | β=0.8 MTF-Grasp-Avg (paper) |")
+    assert [line.split(" | ")[0] for line in lines[2:]] == ["| R3", "| R4", "| R5", "| R6", "| R7"]
+    assert lines[2] == "| R3 | 40.0 ± 14.1 | n/a | 65.0 ± 7.1 | n/a | — | n/a | — | n/a |"
+    assert lines[3].startswith("| R4 | 40.0 ± 0.0 | n/a | 70.0 ± 0.0 |")
+
+
+def test_table_iv_and_topj(runs_dir):
+    runs = load_results(runs_dir)
+    lines = table_class(runs).splitlines()
+    assert lines[0] == ("| Distribution | FedAvg (ours) | FedAvg (paper) | MTF-Grasp-Avg (ours) | "
+                        "MTF-Grasp-Avg (paper) |")
+    assert lines[2:] == ["| IID | 70.0 (n=1) | n/a | 75.0 (n=1) | n/a |",
+                         "| α=0.5 | — | n/a | 50.0 (n=1) | n/a |",
+                         "| α=0 | 30.0 ± 14.1 | n/a | — | n/a |"]
+    topj = table_topj(runs).splitlines()
+    assert topj[0] == "| β=0.8: j | λ_DDS=1, λ_DQS=0 | λ_DDS=0, λ_DQS=1 |"
+    assert topj[2:] == ["| 1 | 55.0 (n=1) | — |", "| 3 | — | 65.0 (n=1) |"]
+
+
+def test_csv_has_every_run(runs_dir, tmp_path):
+    written = write_report(runs_dir, tmp_path / "rep", partition_plot=False)
+    with written["csv"].open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == 13
+    by_cell = {r["cell"]: r for r in rows}
+    first = by_cell["q05-fedavg-s0"]
+    assert first["status"] == "completed" and first["strategy"] == "fedavg" and first["beta"] == "0.5"
+    assert first["alpha"] == "" and float(first["final-accuracy"]) == 0.8
+    assert float(first["best-accuracy"]) == 0.4 and first["rounds"] == "2"
+    assert float(first["logical-bytes-per-round"]) == 1500.0 and float(first["physical-bytes-per-round"]) == 2250.0
+    assert float(first["wall-seconds"]) == 100.0
+    assert json.loads(first["per-robot-accuracy"])["2"] == 0.3
+    assert by_cell["q08-mtf-avg-s0"]["status"] == "running"
+    assert by_cell["a0-fedavg-s0"]["alpha"] == "0.0" and by_cell["a0-fedavg-s0"]["beta"] == ""
+
+
+def test_report_markdown_and_plots(runs_dir, tmp_path):
+    written = write_report(runs_dir, tmp_path / "rep", partition_plot=False)
+    text = written["report"].read_text()
+    assert "## Table II" in text and "## Table III" in text and "## Table IV" in text
+    assert "not available to this project" in text
+    assert "13 runs found, 12 completed; seeds [0, 1]." in text
+    for name in ("accuracy-quantity", "accuracy-class", "accuracy-topj", "bytes"):
+        assert written[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"![{name}]({name}.png)" in text
+
+
+def test_bad_inputs_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        load_results(tmp_path)
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "results.json").write_text("{not json")
+    with pytest.raises(ValueError, match="x/results.json: not valid JSON"):
+        load_results(tmp_path)
+
+
+def test_partition_plot_from_the_runs_configs(tiny_synthetic, tmp_path):
+    from mtf_grasp_app.commands.partition import compute_partition
+    from mtf_grasp_app.commands.report import plot_partitions
+
+    root = tmp_path / "runs"
+    extra = {"data-dir": str(tiny_synthetic)}
+    make_run(root, "q", "mtf-avg", "quantity", 0, 0.5, beta=0.5, robots=4, extra=extra)
+    make_run(root, "a", "fedavg", "class", 0, 0.5, alpha=0.5, robots=4, extra=extra)
+    path = plot_partitions(load_results(root), tmp_path / "partitions.png")
+    assert path is not None and path.read_bytes()[:4] == b"\x89PNG"
+    # the drawn counts are the robots' own: same loader, partitioner and seed
+    view = compute_partition("quantity", 4, beta=0.5, data_dir=tiny_synthetic, image_size=32)
+    assert sum(map(sum, view.counts())) == len(view.labels)
+
+
+def test_gains_are_paired_by_seed(tmp_path):
+    root = tmp_path / "gains"
+    # seed 1's split is easier for both: paired differences ignore that, per-algorithm std would not
+    make_run(root, "f-s0", "fedavg", "quantity", 0, 0.50, beta=0.7, rounds=(0.1, 0.2, 0.3, 0.4, 0.5, 0.5))
+    make_run(root, "f-s1", "fedavg", "quantity", 1, 0.80, beta=0.7, rounds=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8))
+    make_run(root, "m-s0", "mtf-avg", "quantity", 0, 0.55, beta=0.7, rounds=(0.3, 0.4, 0.5, 0.6, 0.7, 0.55))
+    make_run(root, "m-s1", "mtf-avg", "quantity", 1, 0.83, beta=0.7, rounds=(0.4, 0.5, 0.6, 0.7, 0.8, 0.83))
+    make_run(root, "m-s2", "mtf-avg", "quantity", 2, 0.99, beta=0.7)  # no FedAvg partner: left out
+    make_run(root, "n-s0", "fednova", "iid", 0, 0.40)
+    runs = load_results(root)
+    by_name = {r.name: r for r in runs}
+    assert rounds_mean(by_name["f-s0"], 1, 5) == pytest.approx(0.3)  # round 6 is not counted
+    final = paired_gains(runs, "mtf-avg", "fedavg", ("quantity", 0.7), lambda r: r.final_accuracy)
+    assert final == pytest.approx([0.05, 0.03])
+    early = paired_gains(runs, "mtf-avg", "fedavg", ("quantity", 0.7), lambda r: rounds_mean(r, 1, 5))
+    assert early == pytest.approx([0.2, 0.1])
+    table = table_gains(runs)
+    lines = table.splitlines()
+    assert lines[0] == "| Setting | MTF-Grasp-Avg − FedAvg: final | MTF-Grasp-Avg − FedAvg: rounds 1–5 |"
+    assert lines[2] == "| β=0.7 | +4.0 ± 1.4 (n=2) | +15.0 ± 7.1 (n=2) |"
+    assert len(lines) == 3  # the IID FedNova run has no MTF-Grasp-Nova partner and no pair column

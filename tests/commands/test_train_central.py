@@ -1,0 +1,140 @@
+"""Centralised training: per-epoch figures, baselines, checkpoint and the command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mtf_grasp_app.commands.train_central import (
+    DEFAULTS,
+    epoch_learning_rate,
+    fixed_grasp_accuracy,
+    load_checkpoint,
+    save_checkpoint,
+    train_central,
+)
+from mtf_grasp_app.commands import main
+from mtf_grasp_app.data import loading
+from mtf_grasp_app.data.dataset import GraspDataset
+from mtf_grasp_app.data.loading import GraspData
+from mtf_grasp_app.data.preprocess import PreparedDataset
+from mtf_grasp_app.grasp.geometry import Grasp
+from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.grasp.training import evaluate
+from tests.data.test_loading import _write_cornell
+
+
+@pytest.fixture(autouse=True)
+def _isolated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setenv("MTF_GRASP_CACHE", str(tmp_path / "cache"))
+    loading.clear_loaded()
+    torch.set_num_threads(1)
+    yield
+    loading.clear_loaded()
+
+
+@pytest.fixture()
+def tiny_dataset(tmp_path: Path) -> Path:
+    return _write_cornell(tmp_path / "tiny", n=10)
+
+
+@pytest.fixture(scope="module")
+def small_synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Eight images of the built-in synthetic generator (one or two per class)."""
+    from mtf_grasp_app.data.synthetic import generate_synthetic
+
+    return generate_synthetic(tmp_path_factory.mktemp("synthetic") / "small", class_counts=[2, 1, 1, 1, 1, 1, 1], progress=False)
+
+
+def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny_dataset: Path, tmp_path: Path):
+    out = tmp_path / "run"
+    summary = train_central(
+        data_dir=tiny_dataset, image_size=32, crop_size=64, epochs=2, batch_size=4, lr=1e-3,
+        test_fraction=0.2, lr_schedule="cosine", out=out,
+    )
+    assert summary["num_train"] == 8 and summary["num_test"] == 2
+    assert [row["epoch"] for row in summary["epochs"]] == [1, 2]
+    for row in summary["epochs"]:
+        assert set(row) == {"epoch", "train_loss", "test_loss", "test_accuracy", "seconds", "lr"}
+        assert np.isfinite(row["train_loss"]) and np.isfinite(row["test_loss"])
+        assert 0.0 <= row["test_accuracy"] <= 1.0
+    assert [row["lr"] for row in summary["epochs"]] == [1e-3, 0.5e-3]  # cosine over 2 epochs
+    assert summary["final_accuracy"] == summary["epochs"][-1]["test_accuracy"]
+    assert set(summary["baselines"]) == {"untrained", "fixed_grasp"}
+    assert Path(summary["checkpoint"]) == out / "model.pt"
+    assert json.loads((out / "history.json").read_text()) == json.loads(json.dumps(summary))
+
+    model, meta = load_checkpoint(out / "model.pt")
+    assert (meta["model"], meta["image_size"], meta["crop_size"], meta["dataset"]) == ("ggcnn-lite", 32, 64, "synthetic")
+    data = loading.load_grasp_data("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2)
+    reloaded = evaluate(model, GraspDataset(data.test), batch_size=32)
+    assert reloaded.accuracy == summary["final_accuracy"]
+    assert reloaded.loss == pytest.approx(summary["epochs"][-1]["test_loss"], rel=1e-5)
+
+
+def test_untrained_baseline_is_the_initial_model(tiny_dataset: Path):
+    summary = train_central(data_dir=tiny_dataset, image_size=32, crop_size=64, epochs=0, test_fraction=0.2, seed=5)
+    torch.manual_seed(5)
+    data = loading.load_grasp_data("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2, seed=5)
+    initial = evaluate(build_model(str(DEFAULTS["model"])), GraspDataset(data.test), batch_size=32)
+    assert summary["baselines"]["untrained"]["test_loss"] == pytest.approx(initial.loss, rel=1e-6)
+    assert summary["final_accuracy"] == initial.accuracy and summary["epochs"] == []
+
+
+def _data_with_test_grasps(test_grasps: list[np.ndarray], train_openings: list[float]) -> GraspData:
+    size = 32
+    def prepared(grasps):
+        n = len(grasps)
+        return PreparedDataset(np.zeros((n, 4, size, size), np.float32), grasps, [f"s{i}" for i in range(n)],
+                               [f"o{i}" for i in range(n)], ["tools"] * n, size, 64, np.zeros((n, 3)))
+    train = [Grasp(10.0, 10.0, 0.7, w, 4.0).corners()[None].astype(np.float32) for w in train_openings]
+    return GraspData(prepared(train), prepared(test_grasps), ("tools",), ["tools"] * len(train), "synthetic", Path("."))
+
+
+def test_fixed_grasp_baseline_is_centred_horizontal_with_the_median_opening():
+    centred = Grasp(15.5, 15.5, 0.0, 12.0, 6.0).corners()[None].astype(np.float32)
+    rotated = Grasp(15.5, 15.5, 1.2, 12.0, 6.0).corners()[None].astype(np.float32)  # > 30° off
+    away = Grasp(4.0, 4.0, 0.0, 12.0, 6.0).corners()[None].astype(np.float32)  # no overlap
+    data = _data_with_test_grasps([centred, rotated, away, centred], train_openings=[8.0, 12.0, 30.0])
+    accuracy, grasp = fixed_grasp_accuracy(data)
+    assert accuracy == 0.5
+    assert (grasp["x"], grasp["y"], grasp["angle"]) == (15.5, 15.5, 0.0)
+    assert grasp["length"] == pytest.approx(12.0, abs=1e-4)
+
+
+def test_command_on_generated_synthetic_data(small_synthetic: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    out = tmp_path / "cli"
+    code = main([
+        "train-central", "--data-dir", str(small_synthetic), "--image-size", "32", "--crop-size", "224",
+        "--epochs", "1", "--batch-size", "4", "--test-fraction", "0.25", "--threads", "1", "--out", str(out),
+    ])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "6 train / 2 test images, model ggcnn-lite" in printed
+    assert "baseline untrained model" in printed and "baseline fixed grasp" in printed
+    assert "final test accuracy" in printed
+    assert (out / "model.pt").is_file() and (out / "history.json").is_file()
+
+
+def test_load_checkpoint_rejects_other_files(tmp_path: Path):
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(1)}, other)
+    with pytest.raises(ValueError, match="not an mtf-grasp checkpoint"):
+        load_checkpoint(other)
+    wrong = save_checkpoint(tmp_path / "wrong.pt", build_model("ggcnn"), "grconvnet", 32, 64)
+    with pytest.raises(ValueError, match="do not fit model 'grconvnet'"):
+        load_checkpoint(wrong)
+
+
+def test_learning_rate_schedules():
+    assert [epoch_learning_rate(0.1, "constant", e, 4) for e in (1, 4)] == [0.1, 0.1]
+    cosine = [epoch_learning_rate(0.1, "cosine", e, 4) for e in (1, 2, 3, 4)]
+    assert cosine == pytest.approx([0.1, 0.1 * (1 + 2**-0.5) / 2, 0.05, 0.1 * (1 - 2**-0.5) / 2])
+    with pytest.raises(ValueError, match="unknown lr_schedule 'step'"):
+        epoch_learning_rate(0.1, "step", 1, 4)

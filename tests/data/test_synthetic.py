@@ -1,0 +1,217 @@
+"""The built-in synthetic dataset: layout, determinism, geometry of its rectangles, classes."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import mtf_grasp_app.data.synthetic as synthetic
+from mtf_grasp_app.commands import main
+from mtf_grasp_app.data.categories import (
+    PAPER_CLASS_COUNTS,
+    PAPER_CLASSES,
+    assign_categories,
+    categories_from_z_txt,
+    classify_description,
+    read_categories_csv,
+    read_cornell_z_txt,
+)
+from mtf_grasp_app.data.cornell import read_cornell, read_rectangles
+from mtf_grasp_app.data.images import load_rgbd
+from mtf_grasp_app.data.synthetic import (
+    MAX_OPENING,
+    ensure_synthetic,
+    generate_synthetic,
+    iter_synthetic_views,
+    scaled_class_counts,
+)
+from mtf_grasp_app.grasp.geometry import Grasp
+
+SMALL = (2, 3, 2, 2, 2, 2, 3)  # 16 images, every class present
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return generate_synthetic(tmp_path_factory.mktemp("synth") / "data", seed=5, class_counts=SMALL, progress=False)
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {
+        str(f.relative_to(folder)): hashlib.sha256(f.read_bytes()).hexdigest()
+        for f in sorted(folder.rglob("*"))
+        if f.is_file()
+    }
+
+
+def test_layout_reads_back_through_cornell_reader(small_dataset: Path) -> None:
+    names = sorted(p.name for p in (small_dataset / "01").iterdir())
+    assert names[:4] == ["pcd0100cneg.txt", "pcd0100cpos.txt", "pcd0100d.tiff", "pcd0100r.png"]
+    assert len(names) == 4 * 16
+    records = read_cornell(small_dataset)
+    assert [r.sample_id for r in records] == [f"pcd{i:04d}" for i in range(100, 116)]
+    assert all(3 <= len(r.grasps) <= 10 for r in records)
+    rgb, depth = load_rgbd(records[0])
+    assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+    assert depth.shape == (480, 640) and depth.dtype == np.float32
+    assert 0.4 < float(depth.min()) and float(depth.max()) < 0.75
+    raw_depth = cv2.imread(str(records[0].depth_path), cv2.IMREAD_UNCHANGED)
+    assert raw_depth.dtype == np.float32 and raw_depth.shape == (480, 640)
+    np.testing.assert_array_equal(depth, raw_depth)  # nothing to inpaint: every pixel valid
+
+
+def test_cpos_text_format_is_cornells(small_dataset: Path) -> None:
+    lines = (small_dataset / "01" / "pcd0100cpos.txt").read_bytes().split(b"\r\n")
+    assert lines[-1] == b"" and len(lines[:-1]) % 4 == 0
+    assert all(line.endswith(b" ") for line in lines[0:3]) and not lines[3].endswith(b" ")
+    assert all(len(line.split()) == 2 for line in lines[:-1])
+
+
+def test_categories_csv_and_z_txt_agree(small_dataset: Path) -> None:
+    from_csv = read_categories_csv(small_dataset / "categories.csv", allowed_classes=PAPER_CLASSES)
+    from_z = categories_from_z_txt(small_dataset / "z.txt")
+    assert from_csv == from_z
+    assert Counter(from_csv.values()) == dict(zip(PAPER_CLASSES, SMALL))
+    records = read_cornell(small_dataset)
+    assert assign_categories(records, from_csv) == [from_csv[r.sample_id] for r in records]
+
+
+def test_z_txt_objects_are_runs_of_views(small_dataset: Path) -> None:
+    entries = read_cornell_z_txt(small_dataset / "z.txt")
+    records = read_cornell(small_dataset)
+    assert [r.object_id for r in records] == [entries[r.sample_id].object_id for r in records]
+    runs = Counter(r.object_id for r in records)
+    assert all(2 <= n <= 3 for n in runs.values())  # class sizes 2 and 3 give objects of 2-3 views
+    ordered = [r.object_id for r in records]
+    assert ordered == sorted(ordered, key=int)  # consecutive images share an object
+    # one z.txt line per rectangle, positive or negative
+    n_lines = len((small_dataset / "z.txt").read_text().splitlines())
+    n_rectangles = sum(
+        len(read_rectangles(p)[0]) for p in small_dataset.glob("01/pcd*c???.txt")
+    )
+    assert n_lines == n_rectangles
+
+
+def test_files_hold_the_generated_views(small_dataset: Path) -> None:
+    for view in itertools.islice(iter_synthetic_views(seed=5, class_counts=SMALL), 4):
+        stem = small_dataset / "01" / view.sample_id
+        bgr = cv2.imread(f"{stem}r.png", cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(bgr[:, :, ::-1], view.rgb)
+        np.testing.assert_array_equal(cv2.imread(f"{stem}d.tiff", cv2.IMREAD_UNCHANGED), view.depth)
+        positives, n_nan = read_rectangles(Path(f"{stem}cpos.txt"))
+        assert n_nan == 0
+        np.testing.assert_allclose(positives, view.positives, atol=5e-4)
+        np.testing.assert_allclose(read_rectangles(Path(f"{stem}cneg.txt"))[0], view.negatives, atol=5e-4)
+
+
+def test_same_seed_same_bytes(tmp_path: Path, small_dataset: Path) -> None:
+    again = generate_synthetic(tmp_path / "again", seed=5, class_counts=SMALL, progress=False)
+    assert _digest(again) == _digest(small_dataset)
+    other = generate_synthetic(tmp_path / "other", seed=6, class_counts=(1, 0, 0, 0, 0, 0, 0), progress=False)
+    assert _digest(other)["01/pcd0100r.png"] != _digest(small_dataset)["01/pcd0100r.png"]
+
+
+def test_rectangles_inside_image_and_across_object() -> None:
+    n_views = 0
+    for view in iter_synthetic_views(seed=11, class_counts=(3, 4, 3, 3, 3, 3, 3)):
+        n_views += 1
+        rows, cols = view.mask.shape
+        for rectangles in (view.positives, view.negatives):
+            assert (rectangles[..., 0] >= 0).all() and (rectangles[..., 0] < cols).all()
+            assert (rectangles[..., 1] >= 0).all() and (rectangles[..., 1] < rows).all()
+        assert 3 <= len(view.positives) <= 10 and 2 <= len(view.negatives) <= 5
+        for corners in view.positives:
+            grasp = Grasp.from_corners(corners)
+            assert view.mask[int(round(grasp.y)), int(round(grasp.x))], (view.sample_id, view.description)
+            assert grasp.length <= MAX_OPENING
+        # The object stands above the table: its pixels are nearer than the table around it.
+        table = np.median(view.depth[~view.mask])
+        assert np.median(view.depth[view.mask]) < table - 0.004
+    assert n_views == 22
+
+
+def test_descriptions_map_back_to_their_class() -> None:
+    for category in PAPER_CLASSES:
+        for k in range(25):
+            model = synthetic._build_object(category, np.random.default_rng([3, k]))
+            assert classify_description(model.description) == category, model.description
+            assert 3 <= len(model.grasps) <= 14
+
+
+def test_plan_follows_class_counts() -> None:
+    plan = synthetic._plan(0, PAPER_CLASS_COUNTS)
+    per_class = Counter()
+    for category, n_views in plan:
+        assert 2 <= n_views <= 5
+        per_class[category] += n_views
+    assert [per_class[c] for c in PAPER_CLASSES] == list(PAPER_CLASS_COUNTS)
+    assert len({category for category, _ in plan[:20]}) >= 4  # classes interleaved, not in blocks
+    with pytest.raises(ValueError, match="7 values"):
+        synthetic._plan(0, (1, 2))
+    with pytest.raises(ValueError, match="all zero"):
+        synthetic._plan(0, (0,) * 7)
+
+
+def test_scaled_class_counts() -> None:
+    assert scaled_class_counts(1.0) == PAPER_CLASS_COUNTS
+    assert scaled_class_counts(0.02) == (2, 4, 2, 2, 2, 2, 4)
+    assert scaled_class_counts(0.001) == (2,) * 7
+    with pytest.raises(ValueError, match="positive"):
+        scaled_class_counts(0)
+
+
+def test_existing_output_refused(tmp_path: Path) -> None:
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("x")
+    with pytest.raises(FileExistsError, match="busy"):
+        generate_synthetic(tmp_path / "busy", class_counts=SMALL, progress=False)
+
+
+def test_interrupted_generation_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    written = []
+
+    def failing_write(folder: Path, view: synthetic.SyntheticView) -> None:
+        if len(written) == 3:
+            raise KeyboardInterrupt
+        written.append(view.sample_id)
+
+    monkeypatch.setattr(synthetic, "_write_view", failing_write)
+    with pytest.raises(KeyboardInterrupt):
+        generate_synthetic(tmp_path / "data", class_counts=SMALL, progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ensure_synthetic_generates_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    real = synthetic.generate_synthetic
+
+    def small_generate(out: Path, seed: int = 0, **_: object) -> Path:
+        calls.append(out)
+        return real(out, seed=seed, class_counts=(1,) * 7, progress=False)
+
+    monkeypatch.setattr(synthetic, "generate_synthetic", small_generate)
+    first = ensure_synthetic(seed=2, root=tmp_path)
+    assert first == tmp_path / "synthetic-v1-seed2"
+    assert ensure_synthetic(seed=2, root=tmp_path) == first
+    assert calls == [first]
+    assert len(read_cornell(first)) == 7
+
+
+def test_ensure_synthetic_uses_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("MTF_GRASP_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(synthetic, "generate_synthetic", lambda out, seed=0, **_: Path(out))
+    assert ensure_synthetic(seed=4) == tmp_path / "cache" / "synthetic-v1-seed4"
+
+
+def test_cli_synth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    assert main(["synth", "--out", str(out), "--seed", "1", "--scale", "0.001", "--quiet"]) == 0
+    assert len(read_cornell(out)) == 14
+    printed = capsys.readouterr().out
+    assert f"wrote 14 images to {out}" in printed
+    assert "wearables" in printed and "885" in printed

@@ -1,0 +1,119 @@
+"""Tests of the rectangle metric (mtf_grasp_app.grasp.metric)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mtf_grasp_app.grasp.geometry import Grasp
+from mtf_grasp_app.grasp.metric import (
+    angle_difference,
+    grasp_accuracy,
+    is_grasp_success,
+    polygon_area,
+    rectangle_iou,
+)
+
+
+def _box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+    """Axis-aligned rectangle, closing axis along x."""
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+
+def test_polygon_area_of_a_box() -> None:
+    assert abs(polygon_area(_box(0, 0, 4, 3))) == 12.0
+
+
+@pytest.mark.parametrize(
+    ("shift", "expected"),
+    [(0.0, 1.0), (2.0, 8 / 12), (5.0, 5 / 15), (6.0, 0.25), (10.0, 0.0), (15.0, 0.0)],
+)
+def test_iou_of_shifted_boxes_is_exact(shift: float, expected: float) -> None:
+    # two 10x10 boxes, one shifted by `shift` along x: IoU = (10 - s) / (10 + s)
+    iou = rectangle_iou(_box(0, 0, 10, 10), _box(shift, 0, 10 + shift, 10))
+    assert iou == pytest.approx(expected, abs=1e-12)
+
+
+def test_iou_of_a_contained_box_and_of_a_45_degree_turn() -> None:
+    assert rectangle_iou(_box(0, 0, 20, 20), _box(5, 5, 15, 15)) == pytest.approx(0.25, abs=1e-12)
+    square = Grasp(50, 50, 0.0, 10, 10)
+    turned = Grasp(50, 50, math.pi / 4, 10, 10)
+    # the intersection is a regular octagon: IoU = 1 / sqrt(2)
+    assert rectangle_iou(square, turned) == pytest.approx(1 / math.sqrt(2), abs=1e-12)
+
+
+def test_iou_ignores_winding_order_and_is_symmetric() -> None:
+    a = Grasp(30, 40, math.radians(20), 25, 10).corners()
+    b = Grasp(35, 42, math.radians(-10), 30, 12).corners()
+    iou = rectangle_iou(a, b)
+    assert 0.0 < iou < 1.0
+    assert rectangle_iou(a[::-1], b) == pytest.approx(iou, abs=1e-12)
+    assert rectangle_iou(b, a[::-1]) == pytest.approx(iou, abs=1e-12)
+
+
+def test_identical_rectangles_succeed() -> None:
+    truth = Grasp(40, 60, math.radians(35), 30, 12)
+    assert rectangle_iou(truth, truth) == pytest.approx(1.0, abs=1e-12)
+    assert is_grasp_success(truth, truth.corners()[None])
+
+
+def test_angle_threshold_is_30_degrees_inclusive_side() -> None:
+    truth = Grasp(50, 50, 0.0, 40, 38).corners()[None]  # near-square: IoU stays high when turned
+    turned_29 = Grasp(50, 50, math.radians(29), 40, 38)
+    turned_31 = Grasp(50, 50, math.radians(31), 40, 38)
+    assert rectangle_iou(turned_31, truth[0]) > 0.7
+    assert is_grasp_success(turned_29, truth)
+    assert not is_grasp_success(turned_31, truth)
+    assert is_grasp_success(Grasp(50, 50, math.radians(-29), 40, 38), truth)
+    assert not is_grasp_success(Grasp(50, 50, math.radians(-31), 40, 38), truth)
+
+
+def test_angle_difference_wraps_around_plus_minus_90_degrees() -> None:
+    assert angle_difference(math.radians(89), math.radians(-89)) == pytest.approx(math.radians(2))
+    assert angle_difference(math.radians(-89), math.radians(89)) == pytest.approx(math.radians(2))
+    assert angle_difference(0.3, 0.3 + math.pi) == pytest.approx(0.0, abs=1e-12)
+    assert angle_difference(0.0, math.pi / 2) == pytest.approx(math.pi / 2)
+    truth = Grasp(50, 50, math.radians(-89), 40, 20).corners()[None]
+    assert is_grasp_success(Grasp(50, 50, math.radians(89), 40, 20), truth)
+
+
+def test_iou_threshold_is_strict() -> None:
+    truth = _box(0, 0, 10, 10)[None]
+    just_above = Grasp.from_corners(_box(5.9, 0, 15.9, 10))  # IoU 4.1 / 15.9 = 0.2579
+    exactly = Grasp.from_corners(_box(6.0, 0, 16.0, 10))  # IoU 0.25
+    just_below = Grasp.from_corners(_box(6.1, 0, 16.1, 10))  # IoU 3.9 / 16.1 = 0.2422
+    assert rectangle_iou(just_above, truth[0]) == pytest.approx(4.1 / 15.9, abs=1e-9)
+    assert rectangle_iou(just_below, truth[0]) == pytest.approx(3.9 / 16.1, abs=1e-9)
+    assert is_grasp_success(just_above, truth)
+    assert not is_grasp_success(exactly, truth)
+    assert not is_grasp_success(just_below, truth)
+
+
+def test_any_one_of_several_ground_truths_is_enough() -> None:
+    pred = Grasp(50, 50, 0.0, 30, 10)
+    far_away = Grasp(150, 150, 0.0, 30, 10).corners()
+    matching = Grasp(52, 50, math.radians(10), 30, 10).corners()
+    assert not is_grasp_success(pred, far_away[None])
+    assert is_grasp_success(pred, np.stack([far_away, matching]))
+    assert is_grasp_success(pred, np.stack([matching, far_away]))
+
+
+def test_both_conditions_must_hold_for_the_same_ground_truth() -> None:
+    pred = Grasp(50, 50, 0.0, 30, 26)
+    right_angle_disjoint = Grasp(150, 50, 0.0, 30, 26).corners()
+    overlapping_wrong_angle = Grasp(50, 50, math.radians(60), 30, 26).corners()
+    assert rectangle_iou(pred, overlapping_wrong_angle) > 0.25
+    assert not is_grasp_success(pred, np.stack([right_angle_disjoint, overlapping_wrong_angle]))
+
+
+def test_grasp_accuracy_counts_missing_predictions_as_failures() -> None:
+    truth = Grasp(50, 50, 0.0, 30, 10)
+    truths = [truth.corners()[None]] * 4
+    predictions = [truth, None, Grasp(50, 50, math.pi / 2, 30, 10), truth]
+    assert grasp_accuracy(predictions, truths) == 0.5
+    with pytest.raises(ValueError, match="ground truths"):
+        grasp_accuracy(predictions, truths[:3])
+    with pytest.raises(ValueError, match="shape"):
+        is_grasp_success(truth, np.zeros((2, 3, 2)))

@@ -1,0 +1,98 @@
+"""Tests of the grasp networks (mtf_grasp_app.grasp.models)."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+import torch
+
+from mtf_grasp_app.grasp.models import MODEL_NAMES, MODEL_REGISTRY, build_model, count_parameters
+
+LOCAL_MODELS = ("ggcnn-lite", "ggcnn", "grconvnet")
+
+
+def test_registry_names() -> None:
+    assert MODEL_NAMES == tuple(MODEL_REGISTRY)
+    assert set(LOCAL_MODELS) | {"equivariant"} == set(MODEL_NAMES)
+
+
+@pytest.mark.parametrize("name", LOCAL_MODELS)
+@pytest.mark.parametrize("size", [96, 224])
+def test_output_maps_have_the_input_size(name: str, size: int) -> None:
+    torch.manual_seed(0)
+    model = build_model(name).eval()
+    with torch.no_grad():
+        out = model(torch.randn(1, 4, size, size))
+    assert out.shape == (1, 4, size, size)
+    assert out.dtype == torch.float32
+    assert torch.isfinite(out).all()
+
+
+def test_ggcnn_also_maps_non_square_inputs_divisible_by_8() -> None:
+    with torch.no_grad():
+        assert build_model("ggcnn")(torch.zeros(1, 4, 40, 64)).shape == (1, 4, 40, 64)
+
+
+@pytest.mark.parametrize(("name", "expected"), [("ggcnn", 69_812), ("grconvnet", 1_900_580)])
+def test_parameter_counts(name: str, expected: int) -> None:
+    count = count_parameters(build_model(name))
+    assert count == expected
+    low, high = {"ggcnn": (55_000, 80_000), "grconvnet": (1_800_000, 2_000_000)}[name]
+    assert low <= count <= high
+
+
+def test_ggcnn_lite_is_ggcnn_with_narrow_outer_layers_and_5x5_kernels() -> None:
+    # weights + biases, layer by layer: 5×5 4→16, 5×5 16→16, 3×3 16→8, then mirrored up, 4 heads 16→1
+    by_hand = (4 * 16 * 25 + 16) + (16 * 16 * 25 + 16) + (16 * 8 * 9 + 8) \
+        + (8 * 8 * 9 + 8) + (8 * 16 * 25 + 16) + (16 * 16 * 25 + 16) + 4 * (16 + 1)
+    model = build_model("ggcnn-lite")
+    assert count_parameters(model) == by_hand == 19_476
+    assert [m.kernel_size for m in model.encoder if hasattr(m, "kernel_size")] == [(5, 5), (5, 5), (3, 3)]
+    assert MODEL_NAMES[0] == "ggcnn-lite"  # the CPU default comes first
+
+
+def test_count_parameters_can_include_frozen_ones() -> None:
+    model = build_model("ggcnn")
+    for p in model.heads.parameters():
+        p.requires_grad_(False)
+    assert count_parameters(model) == 69_812 - 4 * 33
+    assert count_parameters(model, trainable_only=False) == 69_812
+
+
+@pytest.mark.parametrize("name", LOCAL_MODELS)
+def test_initialisation_is_deterministic_under_manual_seed(name: str) -> None:
+    torch.manual_seed(123)
+    first = build_model(name).state_dict()
+    torch.manual_seed(123)
+    second = build_model(name).state_dict()
+    torch.manual_seed(124)
+    third = build_model(name).state_dict()
+    assert first.keys() == second.keys()
+    assert all(torch.equal(first[k], second[k]) for k in first)
+    assert not all(torch.equal(first[k], third[k]) for k in first)
+
+
+def test_keyword_arguments_reach_the_constructor() -> None:
+    small = build_model("grconvnet", channels=8, num_residual=2)
+    assert count_parameters(small) < 200_000
+    depth_only = build_model("ggcnn", in_channels=1)
+    with torch.no_grad():
+        assert depth_only(torch.zeros(1, 1, 32, 32)).shape == (1, 4, 32, 32)
+
+
+def test_bad_names_and_inputs_are_rejected() -> None:
+    with pytest.raises(ValueError, match="valid names: ggcnn-lite, ggcnn, grconvnet, equivariant"):
+        build_model("resnet")
+    with pytest.raises(ValueError, match="divisible by 8"):
+        build_model("ggcnn")(torch.zeros(1, 4, 60, 60))
+    with pytest.raises(ValueError, match=r"\(B, 4, S, S\)"):
+        build_model("grconvnet")(torch.zeros(1, 3, 64, 64))
+
+
+def test_a_missing_equivariant_module_fails_only_when_asked_for(monkeypatch: pytest.MonkeyPatch) -> None:
+    # None in sys.modules makes the import fail as if the file did not exist
+    monkeypatch.setitem(sys.modules, "mtf_grasp_app.grasp.models.equivariant", None)
+    with pytest.raises(ValueError, match="equivariant.py"):
+        build_model("equivariant")
+    assert count_parameters(build_model("ggcnn")) == 69_812
