@@ -78,7 +78,7 @@ def _inject(settings: RunSettings, robot: RobotData, message: Message, action: s
     """Act out an injected fault; return True when the reply must carry NaN weights."""
     if not settings.inject_fault:
         return False
-    fault = fault_for(settings.inject_fault, robot.robot, _round(message), action)
+    fault = fault_for(settings.inject_fault, robot.partition_id, _round(message), action)
     if fault is None:
         return False
     fault.before_reply()
@@ -106,7 +106,7 @@ def _train(message: Message, context: Context, action: str, phase: str) -> tuple
     arrays, stats, normaliser = train_robot(settings, robot, message.content[ARRAYS_KEY], epochs,
                                             _round(message), phase)
     context.state[LOCAL] = arrays
-    log(logging.INFO, "Robot %d %s round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.robot, action,
+    log(logging.INFO, "Robot %d %s round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.partition_id, action,
         _round(message), epochs, stats.num_steps, stats.loss, stats.seconds)
     return (_poisoned(arrays) if nan else arrays), _train_metrics(robot, stats, normaliser)
 
@@ -117,8 +117,8 @@ def query(message: Message, context: Context) -> Message:
     settings, robot = _robot(context)
     _inject(settings, robot, message, "query")
     metrics = MetricRecord({NUM_EXAMPLES: robot.num_examples, DDS: robot.dds})
-    if robot.robot >= 0:
-        metrics["partition-id"] = robot.robot
+    if robot.partition_id >= 0:
+        metrics["partition-id"] = robot.partition_id
     attributes = ConfigRecord({k: v for k, v in context.node_config.items()
                                if isinstance(v, str) and k not in ("data-dir", "categories", "dataset")})
     return Message(RecordDict({METRICS_KEY: metrics, "attributes": attributes}), reply_to=message)
@@ -154,7 +154,7 @@ def train_group(message: Message, context: Context) -> Message:
     context.state[LOCAL] = arrays
     metrics = _train_metrics(robot, stats, normaliser)
     context.state[OWN_METRICS] = metrics
-    log(logging.INFO, "Robot %d train.group round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.robot,
+    log(logging.INFO, "Robot %d train.group round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.partition_id,
         _round(message), epochs, stats.num_steps, stats.loss, stats.seconds)
     return Message(RecordDict({METRICS_KEY: metrics}), reply_to=message)
 
@@ -181,7 +181,7 @@ def train_aggregate(message: Message, context: Context) -> Message:
     # A further inner round continues from the group model.
     context.state[SEED] = group
     context.state[SEED_NORMALISER] = MetricRecord({NORMALISER: float(metrics[NORMALISER])})
-    log(logging.INFO, "Robot %d aggregated its group of %d in %.2fs", robot.robot,
+    log(logging.INFO, "Robot %d aggregated its group of %d in %.2fs", robot.partition_id,
         int(metrics["num-members"]) + 1, time.perf_counter() - started)
     return Message(RecordDict({ARRAYS_KEY: group, METRICS_KEY: metrics}), reply_to=message)
 

@@ -26,7 +26,7 @@ from strategies.metering import MeteredGrid
 from strategies.mtf_grasp import NotEnoughUpdates
 from strategies.protocol import EPOCHS, ROUND_OFFSET
 from strategies.ranking import Ranking, rank_robots
-from strategies.robots import evaluate_robots, query_robots, wait_for_nodes
+from strategies.nodes import evaluate_robots, query_robots, wait_for_nodes
 from strategies.screened import ScreenedFedAvg, ScreenedFedNova
 
 app = ServerApp()

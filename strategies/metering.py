@@ -7,7 +7,7 @@ from collections.abc import Iterable
 from flwr.app import Message, RecordDict
 from flwr.serverapp import Grid
 
-from .robots import send_and_receive
+from .nodes import send_and_receive
 
 __all__ = ["MeteredGrid", "array_bytes"]
 

@@ -62,7 +62,7 @@ from .protocol import (
 )
 from .ranking import GROUPINGS, Ranking, RobotReport, natural_key, rank_robots
 from .replies import Update, error_reason, update_from_reply
-from .robots import evaluate_robots, query_robots, send_and_receive, wait_for_nodes
+from .nodes import evaluate_robots, query_robots, send_and_receive, wait_for_nodes
 
 __all__ = ["MTFGrasp", "NotEnoughUpdates", "GroupOutcome", "RoundOutcome", "wait_for_nodes"]
 

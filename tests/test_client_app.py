@@ -122,7 +122,7 @@ def test_robots_with_own_folders_and_no_partition_id_draw_their_own_seeds(tiny_s
     b = load_robot_data(settings, {"data-dir": str(second)})
     again = load_robot_data(settings, {"data-dir": str(tmp_path / "robot-a" / ".." / "robot-a")})
     numbered = load_robot_data(settings, {"data-dir": str(second), "partition-id": 5})
-    assert a.robot == b.robot == -1
+    assert a.partition_id == b.partition_id == -1
     assert a.seed_id != b.seed_id  # same samples, different folders: different batches
     assert again.seed_id == a.seed_id  # the same folder, however it is spelled
     assert numbered.seed_id == 5

@@ -20,7 +20,7 @@ from mtf_grasp_app.settings import ConfigError, load_settings
 from strategies import LocalGrid
 from strategies.mtf_grasp import NotEnoughUpdates
 from strategies.ranking import rank_robots
-from strategies.robots import query_robots
+from strategies.nodes import query_robots
 from tests.federation.test_reliability import N, node_configs, results, run_config, serve
 
 

@@ -30,7 +30,7 @@ from flwr.common import log
 from torch import nn
 
 from mtf_grasp_app.data.dataset import GraspDataset
-from mtf_grasp_app.data.loading import DATASETS, GraspData, load_grasp_data
+from mtf_grasp_app.data.loading import DATASETS, DataSplits, load_grasp_data
 from mtf_grasp_app.data.splits import SPLITS
 
 __all__ = [
@@ -140,7 +140,7 @@ def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict[str, object]]:
     return model, meta
 
 
-def fixed_grasp_accuracy(data: GraspData) -> tuple[float, dict[str, float]]:
+def fixed_grasp_accuracy(data: DataSplits) -> tuple[float, dict[str, float]]:
     """Accuracy on the test split of one fixed grasp: crop centre, horizontal, median opening.
 
     Returns

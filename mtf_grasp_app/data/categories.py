@@ -29,7 +29,7 @@ from pathlib import Path
 
 from flwr.common import log
 
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.samples import SampleFiles
 
 __all__ = [
     "KEYWORD_CLASSES",
@@ -346,7 +346,7 @@ def write_categories_csv(path: Path, categories: Mapping[str, str]) -> None:
 
 
 def assign_categories(
-    records: Sequence[SampleRecord],
+    records: Sequence[SampleFiles],
     mapping: Mapping[str, str],
     source: Path | str | None = None,
 ) -> list[str]:
@@ -354,7 +354,7 @@ def assign_categories(
 
     Parameters
     ----------
-    records : sequence of SampleRecord
+    records : sequence of SampleFiles
     mapping : mapping
         ``sample_id -> category`` (from :func:`read_categories_csv` or
         :func:`categories_from_z_txt`).

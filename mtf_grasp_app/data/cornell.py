@@ -23,7 +23,7 @@ import numpy as np
 from flwr.common import log
 
 from mtf_grasp_app.data.categories import object_ids_from_z_txt
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.samples import SampleFiles
 
 __all__ = ["read_cornell", "read_rectangles"]
 
@@ -84,7 +84,7 @@ def read_rectangles(path: Path) -> tuple[np.ndarray, int]:
     return corners[usable].astype(np.float32), int((~usable).sum())
 
 
-def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleRecord]:
+def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
     """Index a dataset in Cornell's layout.
 
     Parameters
@@ -98,7 +98,7 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleRecord]:
 
     Returns
     -------
-    list of SampleRecord
+    list of SampleFiles
         Sorted by sample id (``"pcd0100"``, ...). Samples without a usable positive rectangle are
         left out with a warning; rectangles containing NaN are skipped with a warning per file.
 
@@ -130,7 +130,7 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleRecord]:
         z_txt = root / "z.txt"
     object_ids = object_ids_from_z_txt(z_txt) if z_txt is not None else {}
 
-    records: list[SampleRecord] = []
+    records: list[SampleFiles] = []
     left_out: list[str] = []
     without_object: list[str] = []
     for sample_id in sorted(rgb_paths):
@@ -160,7 +160,7 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleRecord]:
         if z_txt is not None and sample_id not in object_ids:
             without_object.append(sample_id)
         records.append(
-            SampleRecord(
+            SampleFiles(
                 sample_id=sample_id,
                 rgb_path=rgb_path,
                 depth_path=depth_path,

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mtf_grasp_app.data.preprocess import PreparedDataset
+from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.grasp.targets import render_targets
 
 __all__ = ["GraspDataset", "rotate_sample", "rotate_grasps", "zoom_sample"]
@@ -103,7 +103,7 @@ class GraspDataset(Dataset):
 
     Parameters
     ----------
-    prepared : PreparedDataset
+    prepared : PreparedArrays
         Source samples.
     indices : sequence of int or None
         Rows of ``prepared`` this dataset exposes, in order; None = all.
@@ -118,7 +118,7 @@ class GraspDataset(Dataset):
 
     def __init__(
         self,
-        prepared: PreparedDataset,
+        prepared: PreparedArrays,
         indices: Sequence[int] | np.ndarray | None = None,
         augment: bool = False,
         zoom: tuple[float, float] | None = None,

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from flwr.common import log
 
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.samples import SampleFiles
 
 __all__ = [
     "CORNELL_IMAGE_SHAPE",
@@ -198,7 +198,7 @@ def fill_missing_depth(depth: np.ndarray, source: Path | str = "<array>") -> np.
     return result
 
 
-def load_rgbd(record: SampleRecord) -> tuple[np.ndarray, np.ndarray]:
+def load_rgbd(record: SampleFiles) -> tuple[np.ndarray, np.ndarray]:
     """Read one sample's pixels.
 
     Returns

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from flwr.common import log
 
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
 
 __all__ = ["jacquard_line_to_grasp", "read_jacquard", "read_jacquard_grasps"]
@@ -80,7 +80,7 @@ def read_jacquard_grasps(path: Path) -> np.ndarray:
     return np.stack(corners).astype(np.float32)
 
 
-def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleRecord]:
+def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleFiles]:
     """Index a Jacquard dataset (or a part of it).
 
     Parameters
@@ -93,7 +93,7 @@ def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleRecord]:
 
     Returns
     -------
-    list of SampleRecord
+    list of SampleFiles
         One per view, ``sample_id = "<k>_<shapenet-id>"``, ``object_id = <shapenet-id>``, sorted by
         object id, then view number. A view whose grasp file holds no grasp is left out with a warning.
 
@@ -109,7 +109,7 @@ def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleRecord]:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"Jacquard dataset folder not found: {root}")
-    records: list[SampleRecord] = []
+    records: list[SampleFiles] = []
     left_out = 0
     n_grasp_files = 0
     for grasp_path in sorted(root.glob("*/*_grasps.txt")):
@@ -133,7 +133,7 @@ def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleRecord]:
             left_out += 1
             continue
         records.append(
-            SampleRecord(
+            SampleFiles(
                 sample_id=f"{view}_{object_id}",
                 rgb_path=rgb_path,
                 depth_path=depth_path,

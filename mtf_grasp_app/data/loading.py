@@ -29,23 +29,23 @@ from pathlib import Path
 
 from flwr.common import log
 
-from mtf_grasp_app.data.preprocess import PreparedDataset, prepare
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.preprocess import PreparedArrays, prepare
+from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.splits import SPLITS, split_indices
 
-__all__ = ["DATASETS", "GraspData", "clear_loaded", "load_grasp_data"]
+__all__ = ["DATASETS", "DataSplits", "clear_loaded", "load_grasp_data"]
 
 #: Dataset names :func:`load_grasp_data` accepts.
 DATASETS = ("synthetic", "cornell", "jacquard")
 
 
 @dataclass(frozen=True)
-class GraspData:
+class DataSplits:
     """A dataset, preprocessed and split.
 
     Attributes
     ----------
-    train, test : PreparedDataset
+    train, test : PreparedArrays
         The two disjoint parts, each with its ``categories``.
     classes : tuple of str
         Categories present in the dataset: the paper's class order when they are all paper
@@ -58,15 +58,15 @@ class GraspData:
         Folder the samples were read from.
     """
 
-    train: PreparedDataset
-    test: PreparedDataset
+    train: PreparedArrays
+    test: PreparedArrays
     classes: tuple[str, ...]
     train_categories: list[str]
     dataset: str
     source: Path
 
 
-_LOADED: dict[tuple[object, ...], GraspData] = {}
+_LOADED: dict[tuple[object, ...], DataSplits] = {}
 
 
 def clear_loaded() -> None:
@@ -99,7 +99,7 @@ def _mapping_from_file(path: Path, dataset: str) -> dict[str, str]:
 
 
 def _categories(
-    records: list[SampleRecord], dataset: str, root: Path, categories: str | Path | None
+    records: list[SampleFiles], dataset: str, root: Path, categories: str | Path | None
 ) -> tuple[list[str], str]:
     """Category per record and a description of where they came from."""
     from mtf_grasp_app.data.categories import assign_categories
@@ -133,7 +133,7 @@ def _class_order(categories: list[str]) -> tuple[str, ...]:
     return tuple(sorted(present))
 
 
-def _read_records(dataset: str, data_dir: str | Path | None) -> tuple[list[SampleRecord], Path]:
+def _read_records(dataset: str, data_dir: str | Path | None) -> tuple[list[SampleFiles], Path]:
     if dataset == "synthetic":
         from mtf_grasp_app.data.cornell import read_cornell
 
@@ -166,7 +166,7 @@ def load_grasp_data(
     split: str = "image-wise",
     test_fraction: float = 0.1,
     seed: int = 0,
-) -> GraspData:
+) -> DataSplits:
     """Load a grasp dataset, preprocessed (disk-cached) and split into train and test.
 
     Parameters
@@ -191,7 +191,7 @@ def load_grasp_data(
 
     Returns
     -------
-    GraspData
+    DataSplits
         The same object for the same arguments within one process.
 
     Raises
@@ -230,7 +230,7 @@ def load_grasp_data(
     )
     train_idx, test_idx = split_indices(split, prepared.object_ids, test_fraction, seed)
     train, test = prepared.subset(train_idx), prepared.subset(test_idx)
-    data = GraspData(
+    data = DataSplits(
         train=train,
         test=test,
         classes=_class_order(labels),

@@ -41,12 +41,12 @@ import cv2
 import numpy as np
 from flwr.common import log
 
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.paths import cache_dir
 
 __all__ = [
     "FORMAT_VERSION",
-    "PreparedDataset",
+    "PreparedArrays",
     "crop_image",
     "crop_window",
     "image_to_model",
@@ -108,7 +108,7 @@ def crop_window(
 def image_to_model(points: np.ndarray, transform: Sequence[float]) -> np.ndarray:
     """Map ``(..., 2)`` original-image pixels ``(x, y)`` into model-input pixels.
 
-    ``transform`` is ``(offset_x, offset_y, scale)`` as stored in :attr:`PreparedDataset.transforms`.
+    ``transform`` is ``(offset_x, offset_y, scale)`` as stored in :attr:`PreparedArrays.transforms`.
     """
     offset = np.asarray(transform[:2], dtype=np.float64)
     scale = float(transform[2])
@@ -220,7 +220,7 @@ def preprocess_sample(
 
 
 @dataclass
-class PreparedDataset:
+class PreparedArrays:
     """Model-ready samples of one dataset, in the reader's order.
 
     Attributes
@@ -269,12 +269,12 @@ class PreparedDataset:
             lengths["categories"] = len(self.categories)
         wrong = {name: size for name, size in lengths.items() if size != n}
         if wrong:
-            raise ValueError(f"PreparedDataset has {n} inputs but {wrong}")
+            raise ValueError(f"PreparedArrays has {n} inputs but {wrong}")
 
     def __len__(self) -> int:
         return len(self.inputs)
 
-    def subset(self, indices: Sequence[int] | np.ndarray) -> PreparedDataset:
+    def subset(self, indices: Sequence[int] | np.ndarray) -> PreparedArrays:
         """The samples at ``indices`` (in that order) as a new dataset.
 
         A contiguous ascending range stays a view of the (possibly memory-mapped) inputs; any
@@ -288,7 +288,7 @@ class PreparedDataset:
         else:
             inputs = np.asarray(self.inputs[idx])
         pick = idx.tolist()
-        return PreparedDataset(
+        return PreparedArrays(
             inputs=inputs,
             grasps=[self.grasps[i] for i in pick],
             sample_ids=[self.sample_ids[i] for i in pick],
@@ -300,7 +300,7 @@ class PreparedDataset:
             cache_path=self.cache_path,
         )
 
-    def with_categories(self, categories: Sequence[str] | None) -> PreparedDataset:
+    def with_categories(self, categories: Sequence[str] | None) -> PreparedArrays:
         """A copy (sharing the arrays) with ``categories`` attached."""
         return dataclasses.replace(
             self, categories=None if categories is None else [str(c) for c in categories]
@@ -319,7 +319,7 @@ def _file_stamp(path: Path | None) -> list[object]:
     return [str(path), stat.st_size, stat.st_mtime_ns]
 
 
-def records_fingerprint(records: Sequence[SampleRecord]) -> str:
+def records_fingerprint(records: Sequence[SampleFiles]) -> str:
     """Hex digest of everything about ``records`` that preprocessing reads.
 
     Ids, file paths with their sizes and modification times, and the rectangles: touching an image
@@ -341,7 +341,7 @@ def records_fingerprint(records: Sequence[SampleRecord]) -> str:
     return digest.hexdigest()
 
 
-def _cache_key(records: Sequence[SampleRecord], params: dict[str, object]) -> str:
+def _cache_key(records: Sequence[SampleFiles], params: dict[str, object]) -> str:
     payload = json.dumps(
         {"format": FORMAT_VERSION, "params": params, "records": records_fingerprint(records)},
         sort_keys=True,
@@ -354,7 +354,7 @@ def _cache_key(records: Sequence[SampleRecord], params: dict[str, object]) -> st
 # --------------------------------------------------------------------------------------------------
 
 
-def _rectangle_centre(record: SampleRecord) -> tuple[float, float]:
+def _rectangle_centre(record: SampleFiles) -> tuple[float, float]:
     grasps = np.asarray(record.grasps, dtype=np.float64)
     if grasps.ndim != 3 or grasps.shape[1:] != (4, 2) or len(grasps) == 0:
         raise ValueError(
@@ -368,7 +368,7 @@ def _rectangle_centre(record: SampleRecord) -> tuple[float, float]:
 
 
 def _fill(
-    records: Sequence[SampleRecord],
+    records: Sequence[SampleFiles],
     inputs: np.ndarray,
     image_size: int,
     crop_size: int | None,
@@ -389,7 +389,7 @@ def _fill(
 
 def _write_cache(
     folder: Path,
-    records: Sequence[SampleRecord],
+    records: Sequence[SampleFiles],
     image_size: int,
     crop_size: int | None,
     params: dict[str, object],
@@ -430,7 +430,7 @@ def _write_cache(
         raise
 
 
-def _read_cache(folder: Path, categories: list[str] | None) -> PreparedDataset:
+def _read_cache(folder: Path, categories: list[str] | None) -> PreparedArrays:
     meta = json.loads((folder / "meta.json").read_text())
     if meta.get("format") != FORMAT_VERSION:
         raise ValueError(f"{folder / 'meta.json'}: format {meta.get('format')}, need {FORMAT_VERSION}")
@@ -439,7 +439,7 @@ def _read_cache(folder: Path, categories: list[str] | None) -> PreparedDataset:
     flat = np.load(folder / "grasps.npy")
     bounds = np.concatenate([[0], np.cumsum(counts)])
     grasps = [flat[bounds[i] : bounds[i + 1]] for i in range(len(counts))]
-    return PreparedDataset(
+    return PreparedArrays(
         inputs=np.load(folder / "inputs.npy", mmap_mode="r"),
         grasps=grasps,
         sample_ids=list(meta["sample_ids"]),
@@ -453,17 +453,17 @@ def _read_cache(folder: Path, categories: list[str] | None) -> PreparedDataset:
 
 
 def prepare(
-    records: Sequence[SampleRecord],
+    records: Sequence[SampleFiles],
     image_size: int = 96,
     crop_size: int | None = 224,
     categories: Sequence[str] | None = None,
     cache: bool = True,
-) -> PreparedDataset:
+) -> PreparedArrays:
     """Preprocess ``records`` into model inputs, reusing the on-disk cache when it matches.
 
     Parameters
     ----------
-    records : sequence of SampleRecord
+    records : sequence of SampleFiles
         Samples to prepare, in order.
     image_size : int
         Side ``S`` of the model input (default 96).
@@ -477,7 +477,7 @@ def prepare(
 
     Returns
     -------
-    PreparedDataset
+    PreparedArrays
 
     Raises
     ------
@@ -513,7 +513,7 @@ def prepare(
             f"Prepared {len(records)} samples at {image_size}px in memory "
             f"({time.perf_counter() - started:.1f} s, cache off)",
         )
-        return PreparedDataset(
+        return PreparedArrays(
             inputs, grasps, [r.sample_id for r in records], [r.object_id for r in records],
             labels, int(image_size), params["crop_size"], transforms,  # type: ignore[arg-type]
         )

@@ -1,4 +1,4 @@
-"""What a dataset reader produces: one :class:`SampleRecord` per annotated image.
+"""What a dataset reader produces: one :class:`SampleFiles` per annotated image.
 
 Records are light (paths and rectangles); pixels are read only by :func:`load_images`, so a reader
 can index a whole dataset without holding its images in memory.
@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SampleRecord"]
+__all__ = ["SampleFiles"]
 
 
 @dataclass(frozen=True)
-class SampleRecord:
+class SampleFiles:
     """One annotated RGB-D grasp image on disk.
 
     Attributes

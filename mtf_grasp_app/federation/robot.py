@@ -27,7 +27,7 @@ from flwr.common import log
 
 from mtf_grasp_app.settings import RunSettings
 from mtf_grasp_app.data.dataset import GraspDataset
-from mtf_grasp_app.data.loading import GraspData, load_grasp_data
+from mtf_grasp_app.data.loading import DataSplits, load_grasp_data
 from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.data.partitioning import class_counts, partition
 from mtf_grasp_app.grasp.training import EvalStats, TrainStats, evaluate, train_local
@@ -54,8 +54,8 @@ def derive_seed(seed: int, server_round: int, robot: int, phase: str) -> int:
 class RobotData:
     """One robot's training samples, class histogram and test set."""
 
-    robot: int  # partition id (or -1 for a robot with its own data folder)
-    data: GraspData
+    partition_id: int  # -1 for a robot with its own data folder
+    data: DataSplits
     train_rows: tuple[int, ...]  # rows of data.train this robot holds
     class_counts: tuple[int, ...]
     test: GraspDataset

@@ -20,8 +20,8 @@ from mtf_grasp_app.commands.train_central import (
 from mtf_grasp_app.commands import main
 from mtf_grasp_app.data import loading
 from mtf_grasp_app.data.dataset import GraspDataset
-from mtf_grasp_app.data.loading import GraspData
-from mtf_grasp_app.data.preprocess import PreparedDataset
+from mtf_grasp_app.data.loading import DataSplits
+from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.grasp.training import evaluate
@@ -85,14 +85,14 @@ def test_untrained_baseline_is_the_initial_model(tiny_dataset: Path):
     assert summary["final_accuracy"] == initial.accuracy and summary["epochs"] == []
 
 
-def _data_with_test_grasps(test_grasps: list[np.ndarray], train_openings: list[float]) -> GraspData:
+def _data_with_test_grasps(test_grasps: list[np.ndarray], train_openings: list[float]) -> DataSplits:
     size = 32
     def prepared(grasps):
         n = len(grasps)
-        return PreparedDataset(np.zeros((n, 4, size, size), np.float32), grasps, [f"s{i}" for i in range(n)],
+        return PreparedArrays(np.zeros((n, 4, size, size), np.float32), grasps, [f"s{i}" for i in range(n)],
                                [f"o{i}" for i in range(n)], ["tools"] * n, size, 64, np.zeros((n, 3)))
     train = [Grasp(10.0, 10.0, 0.7, w, 4.0).corners()[None].astype(np.float32) for w in train_openings]
-    return GraspData(prepared(train), prepared(test_grasps), ("tools",), ["tools"] * len(train), "synthetic", Path("."))
+    return DataSplits(prepared(train), prepared(test_grasps), ("tools",), ["tools"] * len(train), "synthetic", Path("."))
 
 
 def test_fixed_grasp_baseline_is_centred_horizontal_with_the_median_opening():

@@ -21,11 +21,11 @@ from mtf_grasp_app.data.categories import (
     read_cornell_z_txt,
     write_categories_csv,
 )
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.samples import SampleFiles
 
 
-def _record(sample_id: str) -> SampleRecord:
-    return SampleRecord(sample_id, Path(f"{sample_id}r.png"), None, np.zeros((1, 4, 2), np.float32), sample_id)
+def _record(sample_id: str) -> SampleFiles:
+    return SampleFiles(sample_id, Path(f"{sample_id}r.png"), None, np.zeros((1, 4, 2), np.float32), sample_id)
 
 
 def test_paper_classes() -> None:

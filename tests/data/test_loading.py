@@ -12,7 +12,7 @@ import pytest
 from mtf_grasp_app.data import loading
 from mtf_grasp_app.data.dataset import GraspDataset, rotate_grasps, zoom_sample
 from mtf_grasp_app.data.loading import load_grasp_data
-from mtf_grasp_app.data.preprocess import PreparedDataset
+from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.metric import angle_difference
 from mtf_grasp_app.grasp.targets import render_targets
@@ -28,7 +28,7 @@ def _isolated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     loading.clear_loaded()
 
 
-def _marked_prepared() -> PreparedDataset:
+def _marked_prepared() -> PreparedArrays:
     """Two samples whose depth channel marks each rectangle's (integer) centre with a 1."""
     grasps = [
         np.stack([Grasp(9.0, 12.0, 0.4, 10.0, 4.0).corners()]).astype(np.float32),
@@ -40,7 +40,7 @@ def _marked_prepared() -> PreparedDataset:
         for rect in rects:
             cx, cy = np.rint(rect.mean(axis=0)).astype(int)
             inputs[i, 0, cy, cx] = 1.0
-    return PreparedDataset(
+    return PreparedArrays(
         inputs, grasps, ["s0", "s1"], ["o0", "o1"], ["tools", "eatery"], S, 224, np.zeros((2, 3))
     )
 

@@ -17,7 +17,7 @@ from mtf_grasp_app.data.preprocess import (
     preprocess_sample,
     records_fingerprint,
 )
-from mtf_grasp_app.data.samples import SampleRecord
+from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.grasp.geometry import Grasp
 
 
@@ -28,13 +28,13 @@ def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     return cache
 
 
-def _write_sample(folder: Path, sample_id: str, rgb: np.ndarray, depth: np.ndarray, grasps: np.ndarray) -> SampleRecord:
+def _write_sample(folder: Path, sample_id: str, rgb: np.ndarray, depth: np.ndarray, grasps: np.ndarray) -> SampleFiles:
     folder.mkdir(parents=True, exist_ok=True)
     rgb_path = folder / f"{sample_id}r.png"
     depth_path = folder / f"{sample_id}d.tiff"
     assert cv2.imwrite(str(rgb_path), rgb[:, :, ::-1])
     assert cv2.imwrite(str(depth_path), depth.astype(np.float32))
-    return SampleRecord(sample_id, rgb_path, depth_path, grasps.astype(np.float32), object_id=sample_id)
+    return SampleFiles(sample_id, rgb_path, depth_path, grasps.astype(np.float32), object_id=sample_id)
 
 
 def _marker_sample(height: int = 120, width: int = 160, x: int = 70, y: int = 50):
@@ -153,7 +153,7 @@ def test_fingerprint_changes_with_files_and_rectangles(tmp_path: Path):
     record = _write_sample(tmp_path, "pcd0001", rgb, depth, grasps)
     base = records_fingerprint([record])
     assert records_fingerprint([record]) == base
-    moved = SampleRecord(record.sample_id, record.rgb_path, record.depth_path, grasps + 1, record.object_id)
+    moved = SampleFiles(record.sample_id, record.rgb_path, record.depth_path, grasps + 1, record.object_id)
     assert records_fingerprint([moved]) != base
     stat = record.depth_path.stat()
     os.utime(record.depth_path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))
@@ -169,7 +169,7 @@ def test_prepare_rejects_bad_input(tmp_path: Path):
         prepare([record], cache=False)
     with pytest.raises(ValueError, match="2 categories for 1 records"):
         prepare([record], categories=["a", "b"], cache=False)
-    missing = SampleRecord("pcd0002", tmp_path / "nope.png", tmp_path / "nope.tiff", np.ones((1, 4, 2), np.float32), "x")
+    missing = SampleFiles("pcd0002", tmp_path / "nope.png", tmp_path / "nope.tiff", np.ones((1, 4, 2), np.float32), "x")
     with pytest.raises(FileNotFoundError, match="nope"):
         prepare([missing])
 
