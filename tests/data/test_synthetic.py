@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-import mtf_grasp_app.data.synthetic as synthetic
+import mtf_grasp_app.data.synthetic.objects as synthetic
 from mtf_grasp_app.commands import main
 from mtf_grasp_app.data.categories import (
     PAPER_CLASS_COUNTS,
