@@ -96,3 +96,24 @@ def test_a_missing_equivariant_module_fails_only_when_asked_for(monkeypatch: pyt
     with pytest.raises(ValueError, match="equivariant.py"):
         build_model("equivariant")
     assert count_parameters(build_model("ggcnn")) == 69_812
+
+
+def test_the_registry_imports_without_torch() -> None:
+    # the run settings read MODEL_NAMES from here; torch must load only when a model is built
+    import subprocess
+
+    code = (
+        "import sys, mtf_grasp_app.grasp.models as m; "
+        "assert 'torch' not in sys.modules, 'torch imported'; "
+        "m.build_model('ggcnn-lite'); assert 'torch' in sys.modules"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+
+
+def test_every_registry_entry_names_an_existing_factory() -> None:
+    import importlib
+
+    for name, target in MODEL_REGISTRY.items():
+        module_name, attribute = target.split(":")
+        assert callable(getattr(importlib.import_module(module_name), attribute)), name
