@@ -27,7 +27,7 @@ from flwr.common import log
 from mtf_grasp_app.settings import RunSettings, load_settings
 from mtf_grasp_app.federation.faults import fault_for
 from mtf_grasp_app.federation.robot import RobotData, evaluate_arrays, load_robot_data, train_robot
-from mtf_grasp_app.grasp.training import configure_threads
+from mtf_grasp_app.grasp.threads import configure_threads
 from strategies.protocol import (
     AGGREGATION,
     ARRAYS_KEY,

@@ -334,7 +334,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``mtf-grasp train-central``; prints the per-epoch table and the baselines."""
-    from mtf_grasp_app.grasp.training import configure_threads
+    from mtf_grasp_app.grasp.threads import configure_threads
 
     configure_threads(args.threads)
     summary = train_central(

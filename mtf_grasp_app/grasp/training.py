@@ -2,8 +2,10 @@
 
 * :func:`train_local` runs ``epochs`` epochs of a fresh optimiser over a dataset and reports how
   many optimiser steps it took (FedNova's ``τ``);
-* :func:`evaluate` scores a model with the rectangle metric;
-* :func:`configure_threads` shares the few CPU cores between concurrent trainers.
+* :func:`evaluate` scores a model with the rectangle metric.
+
+(How many threads a trainer uses is :mod:`mtf_grasp_app.grasp.threads`' business, which optimisers
+exist :mod:`mtf_grasp_app.grasp.optim`'s.)
 
 Datasets yield ``(x, y)``: input ``(4, S, S)`` and target maps ``(4, S, S)`` float32 tensors. For
 evaluation the dataset also exposes ``ground_truth(i) -> np.ndarray (k, 4, 2)``, the positive
@@ -14,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -22,17 +23,14 @@ from typing import Protocol
 import numpy as np
 import torch
 import torch.nn.functional as F
-from flwr.common import log
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from mtf_grasp_app.grasp.decode import decode_grasps
 from mtf_grasp_app.grasp.metric import is_grasp_success
+from mtf_grasp_app.grasp.optim import make_optimizer
 
 __all__ = [
-    "THREADS_ENV",
-    "OPTIMIZERS",
-    "configure_threads",
     "grasp_loss",
     "TrainStats",
     "train_local",
@@ -41,62 +39,7 @@ __all__ = [
     "GroundTruthDataset",
 ]
 
-#: Environment variable that fixes the number of torch threads per trainer.
-THREADS_ENV = "MTF_GRASP_THREADS"
-#: Local optimisers :func:`train_local` knows.
-OPTIMIZERS = ("adam", "sgd")
-
-_interop_threads_set = False
-
-
-def _available_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))  # respects container / taskset limits
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
-def configure_threads(num_threads: int | None = None, concurrent_trainers: int = 1) -> int:
-    """Set torch's intra-op (and, once, inter-op) thread counts for one trainer.
-
-    Parameters
-    ----------
-    num_threads : int or None
-        Threads to use. None: the ``MTF_GRASP_THREADS`` environment variable if set, else
-        ``max(1, cpu_count // concurrent_trainers)``.
-    concurrent_trainers : int
-        How many trainers share the machine's cores at the same time (e.g. simulated robots).
-
-    Returns
-    -------
-    int
-        The number of intra-op threads now in use.
-    """
-    if concurrent_trainers < 1:
-        raise ValueError(f"concurrent_trainers must be >= 1, got {concurrent_trainers}")
-    if num_threads is None:
-        env_value = os.environ.get(THREADS_ENV, "").strip()
-        if env_value:
-            try:
-                num_threads = int(env_value)
-            except ValueError:
-                raise ValueError(f"{THREADS_ENV} must be a positive integer, got {env_value!r}") from None
-            if num_threads < 1:
-                raise ValueError(f"{THREADS_ENV} must be a positive integer, got {env_value!r}")
-        else:
-            num_threads = max(1, _available_cpus() // concurrent_trainers)
-    if num_threads < 1:
-        raise ValueError(f"num_threads must be >= 1, got {num_threads}")
-    torch.set_num_threads(num_threads)
-    global _interop_threads_set
-    if not _interop_threads_set:
-        # torch allows this only before the first inter-op parallel work; later calls raise
-        try:
-            torch.set_num_interop_threads(num_threads)
-        except RuntimeError:
-            pass
-        _interop_threads_set = True
-    return torch.get_num_threads()
+logger = logging.getLogger(__name__)
 
 
 def grasp_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -183,18 +126,6 @@ def _model_device(model: nn.Module) -> torch.device:
         return torch.device("cpu")
 
 
-def _make_optimizer(
-    model: nn.Module, optimizer: str, lr: float, momentum: float, weight_decay: float
-) -> torch.optim.Optimizer:
-    if optimizer == "adam":
-        if momentum != 0.0:
-            log(logging.WARNING, f"momentum={momentum} is ignored by Adam (it uses its own betas)")
-        return torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
-    if optimizer == "sgd":
-        return torch.optim.SGD(model.parameters(), lr=lr, momentum=momentum, weight_decay=weight_decay)
-    raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
-
-
 def train_local(
     model: nn.Module,
     dataset: Dataset,
@@ -234,6 +165,35 @@ def train_local(
     -------
     TrainStats
     """
+    _check_training_arguments(epochs, batch_size, lr, momentum, weight_decay)
+    num_examples = len(dataset)
+    if num_examples == 0:
+        raise ValueError("train_local got an empty dataset")
+    # created before the early return so a bad optimiser name fails even for epochs=0
+    opt = make_optimizer(model, optimizer, lr, momentum, weight_decay)
+
+    start = time.perf_counter()
+    if epochs == 0:
+        return TrainStats(0, num_examples, float("nan"), time.perf_counter() - start)
+
+    generator = torch.Generator().manual_seed(int(seed))
+    loader = DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, generator=generator, num_workers=0, drop_last=False
+    )
+    was_training = model.training
+    model.train()
+    try:
+        num_steps, mean_loss = _run_epochs(model, loader, opt, epochs)
+    finally:
+        model.train(was_training)
+    if not math.isfinite(mean_loss):
+        logger.warning("local training loss is %s after %d steps (lr=%s)", mean_loss, num_steps, lr)
+    return TrainStats(num_steps, num_examples, mean_loss, time.perf_counter() - start)
+
+
+def _check_training_arguments(
+    epochs: int, batch_size: int, lr: float, momentum: float, weight_decay: float
+) -> None:
     if epochs < 0:
         raise ValueError(f"epochs must be >= 0, got {epochs}")
     if batch_size < 1:
@@ -244,43 +204,28 @@ def train_local(
         raise ValueError(f"momentum must be in [0, 1), got {momentum}")
     if weight_decay < 0:
         raise ValueError(f"weight_decay must be >= 0, got {weight_decay}")
-    num_examples = len(dataset)
-    if num_examples == 0:
-        raise ValueError("train_local got an empty dataset")
-    opt = _make_optimizer(model, optimizer, lr, momentum, weight_decay)
 
-    start = time.perf_counter()
-    if epochs == 0:
-        return TrainStats(0, num_examples, float("nan"), time.perf_counter() - start)
 
+def _run_epochs(
+    model: nn.Module, loader: DataLoader, opt: torch.optim.Optimizer, epochs: int
+) -> tuple[int, float]:
+    """Optimiser steps over ``epochs`` passes of ``loader``: the step count and the mean loss per example."""
     device = _model_device(model)
-    generator = torch.Generator().manual_seed(int(seed))
-    loader = DataLoader(
-        dataset, batch_size=batch_size, shuffle=True, generator=generator, num_workers=0, drop_last=False
-    )
-    was_training = model.training
-    model.train()
     num_steps = 0
     loss_sum = 0.0
     seen = 0
-    try:
-        for _ in range(epochs):
-            for x, y in loader:
-                x = x.to(device, non_blocking=True)
-                y = y.to(device, non_blocking=True)
-                opt.zero_grad(set_to_none=True)
-                loss = grasp_loss(model(x), y)
-                loss.backward()
-                opt.step()
-                num_steps += 1
-                loss_sum += float(loss.detach()) * len(x)
-                seen += len(x)
-    finally:
-        model.train(was_training)
-    mean_loss = loss_sum / seen
-    if not math.isfinite(mean_loss):
-        log(logging.WARNING, f"local training loss is {mean_loss} after {num_steps} steps (lr={lr})")
-    return TrainStats(num_steps, num_examples, mean_loss, time.perf_counter() - start)
+    for _ in range(epochs):
+        for x, y in loader:
+            x = x.to(device, non_blocking=True)
+            y = y.to(device, non_blocking=True)
+            opt.zero_grad(set_to_none=True)
+            loss = grasp_loss(model(x), y)
+            loss.backward()
+            opt.step()
+            num_steps += 1
+            loss_sum += float(loss.detach()) * len(x)
+            seen += len(x)
+    return num_steps, loss_sum / seen
 
 
 @torch.no_grad()
@@ -322,17 +267,26 @@ def evaluate(model: nn.Module, dataset: GroundTruthDataset, batch_size: int = 32
             pred = model(x.to(device))
             loss_sum += float(grasp_loss(pred, y.to(device))) * len(x)
             for maps in pred.float().cpu().numpy():
-                if not np.isfinite(maps).all():
-                    # a diverged model: score the image as a failure instead of aborting the run
+                success = _top_grasp_succeeds(maps, dataset.ground_truth(index))
+                if success is None:
                     non_finite += 1
-                else:
-                    grasps = decode_grasps(maps, max_grasps=1)
-                    if grasps and is_grasp_success(grasps[0], dataset.ground_truth(index)):
-                        successes += 1
+                elif success:
+                    successes += 1
                 index += 1
     finally:
         model.train(was_training)
     if non_finite:
-        log(logging.WARNING, f"{non_finite} of {num_examples} predictions contain NaN/inf, scored as failures")
+        logger.warning("%d of %d predictions contain NaN/inf, scored as failures", non_finite, num_examples)
     return EvalStats(successes / num_examples, loss_sum / num_examples, num_examples)
 
+
+def _top_grasp_succeeds(maps: np.ndarray, ground_truth: np.ndarray) -> bool | None:
+    """Whether the top-1 grasp decoded from ``maps`` ``(4, S, S)`` matches ``ground_truth``.
+
+    None for maps that are not finite: a diverged model's image is scored as a failure instead
+    of aborting the run.
+    """
+    if not np.isfinite(maps).all():
+        return None
+    grasps = decode_grasps(maps, max_grasps=1)
+    return bool(grasps) and is_grasp_success(grasps[0], ground_truth)

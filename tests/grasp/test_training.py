@@ -9,13 +9,11 @@ import pytest
 import torch
 from torch import nn
 
-from mtf_grasp_app.grasp import training
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.grasp.targets import render_targets
 from mtf_grasp_app.grasp.training import (
     EvalStats,
-    configure_threads,
     evaluate,
     grasp_loss,
     train_local,
@@ -192,14 +190,25 @@ def test_evaluate_needs_ground_truth() -> None:
         evaluate(Oracle(), plain)
 
 
-def test_configure_threads(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv(training.THREADS_ENV, raising=False)
-    monkeypatch.setattr(training, "_available_cpus", lambda: 8)
-    assert configure_threads(concurrent_trainers=4) == 2
-    assert configure_threads(concurrent_trainers=16) == 1
-    assert configure_threads(1) == 1
-    monkeypatch.setenv(training.THREADS_ENV, "3")
-    assert configure_threads(concurrent_trainers=8) == 3
-    monkeypatch.setenv(training.THREADS_ENV, "many")
-    with pytest.raises(ValueError, match="MTF_GRASP_THREADS"):
-        configure_threads()
+def test_adam_warns_that_it_ignores_momentum(caplog: pytest.LogCaptureFixture) -> None:
+    model = build_model("ggcnn-lite")
+    with caplog.at_level("WARNING", logger="mtf_grasp_app.grasp.optim"):
+        train_local(model, TinyGraspDataset(2), epochs=0, batch_size=1, lr=1e-3, seed=0, momentum=0.5)
+    assert "momentum=0.5 is ignored by Adam" in caplog.text
+
+
+def test_unknown_optimizer_is_rejected_even_without_epochs() -> None:
+    with pytest.raises(ValueError, match="choose one of adam, sgd"):
+        train_local(build_model("ggcnn-lite"), TinyGraspDataset(2), epochs=0, batch_size=1, lr=1e-3, seed=0,
+                    optimizer="rmsprop")
+
+
+def test_the_optimizer_list_imports_without_torch() -> None:
+    # the run settings validate "optimizer" against OPTIMIZERS
+    import subprocess
+    import sys
+
+    code = "import sys, mtf_grasp_app.grasp.optim as o; assert 'torch' not in sys.modules; print(o.OPTIMIZERS)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "('adam', 'sgd')"
