@@ -6,9 +6,11 @@ A predicted grasp succeeds on an image when, for at least one positive ground-tr
 * the wrap-safe angle difference ``|((θp − θg + π/2) mod π) − π/2|`` is at most
   ``angle_threshold`` (30°).
 
-Both conditions must hold for the *same* ground truth. IoU is computed exactly on the polygons
-(convex polygon clipping in float64), not on rasterised pixels. Accuracy is successes / images, an
-image without a prediction (no quality peak) counting as a failure.
+Both conditions must hold for the *same* ground truth. IoU is computed on the polygons, not on
+rasterised pixels: OpenCV's convex-polygon intersection (``cv2.intersectConvexConvex``) and
+``cv2.contourArea``, which take float32 corners; the corners are centred first, so the IoU agrees
+with an exact float64 computation to ~1e-7. Accuracy is successes / images, an image without a
+prediction (no quality peak) counting as a failure.
 """
 
 from __future__ import annotations
@@ -16,12 +18,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 from mtf_grasp_app.grasp.geometry import Grasp
 
 __all__ = [
-    "polygon_area",
     "rectangle_iou",
     "angle_difference",
     "is_grasp_success",
@@ -48,43 +50,8 @@ def _as_angle(rect: Grasp | np.ndarray | float) -> float:
     return Grasp.from_corners(_as_corners(rect)).angle
 
 
-def polygon_area(points: np.ndarray) -> float:
-    """Signed area of a polygon ``(n, 2)`` (shoelace formula); positive when counter-clockwise
-    in a y-up frame (clockwise on screen, where rows grow downwards)."""
-    if len(points) < 3:
-        return 0.0
-    x, y = points[:, 0], points[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-
-
-def _clip_convex(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
-    """Sutherland–Hodgman: the part of convex polygon ``subject`` inside convex ``clip``.
-
-    Both polygons must have positive signed area (see :func:`polygon_area`).
-    """
-    output = subject
-    for i in range(len(clip)):
-        if len(output) == 0:
-            break
-        edge_start, edge_end = clip[i], clip[(i + 1) % len(clip)]
-        edge = edge_end - edge_start
-        # >= 0: on the inner (left) side of the edge for a positively oriented clip polygon
-        side = edge[0] * (output[:, 1] - edge_start[1]) - edge[1] * (output[:, 0] - edge_start[0])
-        kept: list[np.ndarray] = []
-        for j in range(len(output)):
-            current, following = output[j], output[(j + 1) % len(output)]
-            s_cur, s_next = side[j], side[(j + 1) % len(output)]
-            if s_cur >= 0:
-                kept.append(current)
-            if (s_cur >= 0) != (s_next >= 0):
-                t = s_cur / (s_cur - s_next)
-                kept.append(current + t * (following - current))
-        output = np.array(kept, dtype=np.float64).reshape(-1, 2)
-    return output
-
-
 def rectangle_iou(a: Grasp | np.ndarray, b: Grasp | np.ndarray) -> float:
-    """Exact intersection over union of two filled rectangles.
+    """Intersection over union of two filled rectangles (any convex quadrilaterals).
 
     Parameters
     ----------
@@ -94,17 +61,24 @@ def rectangle_iou(a: Grasp | np.ndarray, b: Grasp | np.ndarray) -> float:
     Returns
     -------
     float
-        IoU in ``[0, 1]``; 0 when both rectangles are degenerate (zero area).
+        IoU in ``[0, 1]``; 0 when either rectangle is degenerate (zero area) or they do not
+        overlap. Within ~1e-7 of the exact float64 value (see the module docstring).
     """
-    pa, pb = _as_corners(a), _as_corners(b)
-    area_a, area_b = polygon_area(pa), polygon_area(pb)
-    if area_a < 0:
-        pa, area_a = pa[::-1], -area_a
-    if area_b < 0:
-        pb, area_b = pb[::-1], -area_b
+    return _corners_iou(_as_corners(a), _as_corners(b))
+
+
+def _corners_iou(pa: np.ndarray, pb: np.ndarray) -> float:
+    """IoU of two checked corner arrays ``(4, 2)`` float64 (see :func:`rectangle_iou`)."""
+    # OpenCV takes float32 only. Shifted so that a's first corner is the origin, the coordinates
+    # are at most a few rectangle sizes and their float32 rounding moves the IoU by ~1e-7, not by
+    # ~1e-6 as at pixel coordinates in the hundreds.
+    corners = (np.concatenate((pa, pb)) - pa[0]).astype(np.float32)
+    pa32, pb32 = corners[:4], corners[4:]
+    area_a, area_b = cv2.contourArea(pa32), cv2.contourArea(pb32)  # unsigned: either winding
     if area_a == 0.0 or area_b == 0.0:
         return 0.0
-    intersection = max(polygon_area(_clip_convex(pa, pb)), 0.0)
+    intersection, _ = cv2.intersectConvexConvex(pa32, pb32)  # 0 when they do not overlap
+    intersection = max(float(intersection), 0.0)
     union = area_a + area_b - intersection
     return float(min(intersection / union, 1.0)) if union > 0 else 0.0
 
@@ -156,10 +130,10 @@ def is_grasp_success(
         raise ValueError(f"ground_truth must have shape (k, 4, 2), got {np.shape(ground_truth)}")
     pred_corners = pred.corners()
     for truth in truths:
-        # the angle test is cheap: run the polygon clipping only for rectangles that pass it
+        # the angle test is cheap (and checks the corners): intersect only rectangles that pass it
         if angle_difference(pred.angle, truth) > angle_threshold:
             continue
-        if rectangle_iou(pred_corners, truth) > iou_threshold:
+        if _corners_iou(pred_corners, truth) > iou_threshold:
             return True
     return False
 

@@ -12,18 +12,16 @@ from mtf_grasp_app.grasp.metric import (
     angle_difference,
     grasp_accuracy,
     is_grasp_success,
-    polygon_area,
     rectangle_iou,
 )
+
+# OpenCV intersects float32 polygons: IoUs agree with exact values to ~1e-7, not to 1e-12.
+TOLERANCE = 1e-6
 
 
 def _box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
     """Axis-aligned rectangle, closing axis along x."""
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
-
-
-def test_polygon_area_of_a_box() -> None:
-    assert abs(polygon_area(_box(0, 0, 4, 3))) == 12.0
 
 
 @pytest.mark.parametrize(
@@ -33,15 +31,15 @@ def test_polygon_area_of_a_box() -> None:
 def test_iou_of_shifted_boxes_is_exact(shift: float, expected: float) -> None:
     # two 10x10 boxes, one shifted by `shift` along x: IoU = (10 - s) / (10 + s)
     iou = rectangle_iou(_box(0, 0, 10, 10), _box(shift, 0, 10 + shift, 10))
-    assert iou == pytest.approx(expected, abs=1e-12)
+    assert iou == pytest.approx(expected, abs=TOLERANCE)
 
 
 def test_iou_of_a_contained_box_and_of_a_45_degree_turn() -> None:
-    assert rectangle_iou(_box(0, 0, 20, 20), _box(5, 5, 15, 15)) == pytest.approx(0.25, abs=1e-12)
+    assert rectangle_iou(_box(0, 0, 20, 20), _box(5, 5, 15, 15)) == pytest.approx(0.25, abs=TOLERANCE)
     square = Grasp(50, 50, 0.0, 10, 10)
     turned = Grasp(50, 50, math.pi / 4, 10, 10)
     # the intersection is a regular octagon: IoU = 1 / sqrt(2)
-    assert rectangle_iou(square, turned) == pytest.approx(1 / math.sqrt(2), abs=1e-12)
+    assert rectangle_iou(square, turned) == pytest.approx(1 / math.sqrt(2), abs=TOLERANCE)
 
 
 def test_iou_ignores_winding_order_and_is_symmetric() -> None:
@@ -49,13 +47,13 @@ def test_iou_ignores_winding_order_and_is_symmetric() -> None:
     b = Grasp(35, 42, math.radians(-10), 30, 12).corners()
     iou = rectangle_iou(a, b)
     assert 0.0 < iou < 1.0
-    assert rectangle_iou(a[::-1], b) == pytest.approx(iou, abs=1e-12)
-    assert rectangle_iou(b, a[::-1]) == pytest.approx(iou, abs=1e-12)
+    assert rectangle_iou(a[::-1], b) == pytest.approx(iou, abs=TOLERANCE)
+    assert rectangle_iou(b, a[::-1]) == pytest.approx(iou, abs=TOLERANCE)
 
 
 def test_identical_rectangles_succeed() -> None:
     truth = Grasp(40, 60, math.radians(35), 30, 12)
-    assert rectangle_iou(truth, truth) == pytest.approx(1.0, abs=1e-12)
+    assert rectangle_iou(truth, truth) == pytest.approx(1.0, abs=TOLERANCE)
     assert is_grasp_success(truth, truth.corners()[None])
 
 
@@ -84,8 +82,8 @@ def test_iou_threshold_is_strict() -> None:
     just_above = Grasp.from_corners(_box(5.9, 0, 15.9, 10))  # IoU 4.1 / 15.9 = 0.2579
     exactly = Grasp.from_corners(_box(6.0, 0, 16.0, 10))  # IoU 0.25
     just_below = Grasp.from_corners(_box(6.1, 0, 16.1, 10))  # IoU 3.9 / 16.1 = 0.2422
-    assert rectangle_iou(just_above, truth[0]) == pytest.approx(4.1 / 15.9, abs=1e-9)
-    assert rectangle_iou(just_below, truth[0]) == pytest.approx(3.9 / 16.1, abs=1e-9)
+    assert rectangle_iou(just_above, truth[0]) == pytest.approx(4.1 / 15.9, abs=TOLERANCE)
+    assert rectangle_iou(just_below, truth[0]) == pytest.approx(3.9 / 16.1, abs=TOLERANCE)
     assert is_grasp_success(just_above, truth)
     assert not is_grasp_success(exactly, truth)
     assert not is_grasp_success(just_below, truth)
@@ -117,3 +115,60 @@ def test_grasp_accuracy_counts_missing_predictions_as_failures() -> None:
         grasp_accuracy(predictions, truths[:3])
     with pytest.raises(ValueError, match="shape"):
         is_grasp_success(truth, np.zeros((2, 3, 2)))
+
+
+def _exact_convex_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Independent float64 reference: half-plane clipping of ``a`` by ``b`` and shoelace areas."""
+
+    def signed_area(points: np.ndarray) -> float:
+        x, y = points[:, 0], points[:, 1]
+        return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+    if signed_area(a) < 0:
+        a = a[::-1]
+    if signed_area(b) < 0:
+        b = b[::-1]
+    inside = a
+    for start, end in zip(b, np.roll(b, -1, axis=0)):
+        if len(inside) == 0:
+            break
+        edge = end - start
+        side = edge[0] * (inside[:, 1] - start[1]) - edge[1] * (inside[:, 0] - start[0])
+        kept = []
+        for j in range(len(inside)):
+            nxt = (j + 1) % len(inside)
+            if side[j] >= 0:
+                kept.append(inside[j])
+            if (side[j] >= 0) != (side[nxt] >= 0):
+                kept.append(inside[j] + side[j] / (side[j] - side[nxt]) * (inside[nxt] - inside[j]))
+        inside = np.array(kept, dtype=np.float64).reshape(-1, 2)
+    intersection = signed_area(inside) if len(inside) >= 3 else 0.0
+    return intersection / (signed_area(a) + signed_area(b) - intersection)
+
+
+def test_iou_matches_an_exact_float64_computation_on_random_near_matching_rectangles() -> None:
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    overlapping = 0
+    for _ in range(2000):
+        x, y = rng.uniform(20, 600, 2)  # pixel coordinates as large as a Jacquard image's
+        angle, length, width = rng.uniform(-math.pi / 2, math.pi / 2), rng.uniform(5, 80), rng.uniform(3, 40)
+        a = Grasp(x, y, angle, length, width)
+        b = Grasp(x + rng.normal(0, 0.3 * length), y + rng.normal(0, 0.3 * width), angle + rng.normal(0, 0.4),
+                  length * rng.uniform(0.6, 1.4), width * rng.uniform(0.6, 1.4))
+        exact = _exact_convex_iou(a.corners(), b.corners())
+        overlapping += exact > 0
+        worst = max(worst, abs(rectangle_iou(a, b) - exact))
+    assert overlapping > 1800  # the sample really tests overlaps, not mostly zeros
+    assert worst < 1e-5
+
+
+def test_degenerate_touching_and_disjoint_rectangles_have_zero_iou() -> None:
+    assert rectangle_iou(_box(0, 0, 10, 0), _box(0, 0, 10, 10)) == 0.0  # a segment
+    assert rectangle_iou(_box(0, 0, 10, 10), _box(3, 3, 3, 3)) == 0.0  # a point inside
+    assert rectangle_iou(_box(0, 0, 0, 0), _box(0, 0, 0, 0)) == 0.0
+    assert rectangle_iou(_box(0, 0, 10, 10), _box(10, 0, 20, 10)) == 0.0  # a shared edge only
+    assert rectangle_iou(_box(0, 0, 10, 10), _box(15, 0, 20, 10)) == 0.0
+    assert rectangle_iou(_box(0, 0, 10, 10), _box(0, 0, 10, 5)) == pytest.approx(0.5, abs=TOLERANCE)
+    with pytest.raises(ValueError, match="finite"):
+        rectangle_iou(_box(0, 0, 10, float("nan")), _box(0, 0, 10, 10))
