@@ -9,9 +9,11 @@ Steps (reference semantics, see docs/models.md):
    neighbourhood and strictly above ``threshold``. A plateau of equal maxima (e.g. a saturated grasp
    region) counts as one peak at the centroid of its connected pixels. Peaks closer than
    ``min_distance`` (Chebyshev distance, pixels) to a higher one are dropped. Highest first.
-   A constant quality map has no peak. Unlike ``skimage.feature.peak_local_max`` (used by the
-   reference), peaks near the image border are *not* excluded: at the 96 px inputs of the paper's
-   network a 20 px border would discard 60 % of the image.
+   A constant quality map has no peak. Peaks near the image border are kept (at the 96 px inputs
+   of the paper's network a 20 px border would discard 60 % of the image). The reference uses
+   ``skimage.feature.peak_local_max``; this is written with OpenCV (``cv2.dilate`` and
+   ``cv2.connectedComponentsWithStats``) because scikit-image is not a dependency and OpenCV,
+   which is, covers it in a few lines.
 4. Each peak becomes a :class:`~mtf_grasp_app.grasp.geometry.Grasp` with the angle at the peak pixel, the
    opening (``length``) = width map × :func:`~mtf_grasp_app.grasp.targets.width_scale` (the same
    constant the targets are normalised with) and a jaw size (``width``) of half the opening: the

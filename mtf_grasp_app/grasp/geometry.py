@@ -9,16 +9,19 @@ Image rows grow downwards, so the y difference is negated. A grasp is symmetric 
 so ``theta`` is wrapped to ``[-pi/2, pi/2)``.
 
 Rectangles of one sample are handled as arrays of shape ``(N, 4, 2)`` (float32).
+:func:`grasps_from_corners` and :func:`corners_of` are the vectorised forms of
+:meth:`Grasp.from_corners` and :meth:`Grasp.corners` for such arrays.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Grasp", "wrap_angle"]
+__all__ = ["Grasp", "GraspArrays", "corners_of", "grasps_from_corners", "wrap_angle"]
 
 
 def wrap_angle(theta: float | np.ndarray) -> float | np.ndarray:
@@ -74,3 +77,79 @@ class Grasp:
                 centre - half_l + half_w,
             ]
         )
+
+
+class GraspArrays(NamedTuple):
+    """``N`` grasps as arrays, the vectorised :class:`Grasp`.
+
+    Attributes
+    ----------
+    centre : np.ndarray
+        ``(N, 2)`` centres ``(x, y)``.
+    angle : np.ndarray
+        ``(N,)`` closing-axis directions in ``[-pi/2, pi/2)``.
+    length : np.ndarray
+        ``(N,)`` openings along the closing axis.
+    width : np.ndarray
+        ``(N,)`` jaw sizes across it.
+    """
+
+    centre: np.ndarray
+    angle: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+
+
+def grasps_from_corners(corners: np.ndarray) -> GraspArrays:
+    """:meth:`Grasp.from_corners` for ``N`` rectangles at once.
+
+    Parameters
+    ----------
+    corners : np.ndarray
+        ``(N, 4, 2)`` corners in Cornell's order.
+
+    Returns
+    -------
+    GraspArrays
+        float64 arrays.
+    """
+    rects = np.asarray(corners, dtype=np.float64)
+    if rects.ndim != 3 or rects.shape[1:] != (4, 2):
+        raise ValueError(f"corners must have shape (N, 4, 2), got {rects.shape}")
+    closing = rects[:, 1] - rects[:, 0]
+    return GraspArrays(
+        centre=rects.mean(axis=1),
+        angle=wrap_angle(np.arctan2(-closing[:, 1], closing[:, 0])),
+        length=np.hypot(closing[:, 0], closing[:, 1]),
+        width=np.linalg.norm(rects[:, 2] - rects[:, 1], axis=1),
+    )
+
+
+def corners_of(centre: np.ndarray, angle: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """:meth:`Grasp.corners` for ``N`` grasps at once.
+
+    Parameters
+    ----------
+    centre : np.ndarray
+        ``(N, 2)`` centres.
+    angle, length, width : np.ndarray
+        ``(N,)`` each, as in :class:`GraspArrays`.
+
+    Returns
+    -------
+    np.ndarray
+        ``(N, 4, 2)`` float64 corners ordered ``p0, p1, p2, p3``.
+    """
+    centre = np.asarray(centre, dtype=np.float64)
+    angle = np.asarray(angle, dtype=np.float64)
+    half_length = np.stack([np.cos(angle), -np.sin(angle)], axis=1) * (np.asarray(length) / 2.0)[:, None]
+    half_width = np.stack([np.sin(angle), np.cos(angle)], axis=1) * (np.asarray(width) / 2.0)[:, None]
+    return np.stack(
+        [
+            centre - half_length - half_width,
+            centre + half_length - half_width,
+            centre + half_length + half_width,
+            centre - half_length + half_width,
+        ],
+        axis=1,
+    )

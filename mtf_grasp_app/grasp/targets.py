@@ -25,9 +25,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
+from mtf_grasp_app.grasp.geometry import corners_of, grasps_from_corners
 
-__all__ = ["WIDTH_FRACTION", "width_scale", "render_targets", "centre_third_corners"]
+__all__ = ["WIDTH_FRACTION", "width_scale", "render_targets"]
 
 #: Openings are normalised by this fraction of the input size (GG-CNN: 150 px at 300 px = 0.5).
 WIDTH_FRACTION = 0.5
@@ -70,25 +70,6 @@ def _check_grasps(grasps: np.ndarray) -> np.ndarray:
     return arr
 
 
-def centre_third_corners(corners: np.ndarray) -> tuple[np.ndarray, Grasp]:
-    """Corners of the centre third of a rectangle along its closing axis, and its grasp.
-
-    Parameters
-    ----------
-    corners : np.ndarray
-        One rectangle ``(4, 2)``, ``(x, y)`` pixels, Cornell corner order.
-
-    Returns
-    -------
-    tuple of np.ndarray and Grasp
-        The shrunken rectangle's corners ``(4, 2)`` float64 and the full rectangle as a
-        :class:`~mtf_grasp_app.grasp.geometry.Grasp`.
-    """
-    grasp = Grasp.from_corners(corners)
-    inner = Grasp(grasp.x, grasp.y, grasp.angle, grasp.length / 3.0, grasp.width)
-    return inner.corners(), grasp
-
-
 def render_targets(grasps: np.ndarray, size: int) -> np.ndarray:
     """Render the quality, cos 2θ, sin 2θ and width maps of a sample's positive rectangles.
 
@@ -116,23 +97,9 @@ def render_targets(grasps: np.ndarray, size: int) -> np.ndarray:
     if len(rects) == 0:
         return np.zeros((4, size, size), dtype=np.float32)
 
-    # Grasp geometry of every rectangle at once (same convention as Grasp.from_corners/corners).
-    centres = rects.mean(axis=1)
-    closing = rects[:, 1] - rects[:, 0]
-    angles = wrap_angle(np.arctan2(-closing[:, 1], closing[:, 0]))
-    lengths = np.hypot(closing[:, 0], closing[:, 1])
-    jaws = np.linalg.norm(rects[:, 2] - rects[:, 1], axis=1)
-    half_closing = np.stack([np.cos(angles), -np.sin(angles)], axis=1) * (lengths / 6.0)[:, None]
-    half_jaw = np.stack([np.sin(angles), np.cos(angles)], axis=1) * (jaws / 2.0)[:, None]
-    inner = np.stack(
-        [
-            centres - half_closing - half_jaw,
-            centres + half_closing - half_jaw,
-            centres + half_closing + half_jaw,
-            centres - half_closing + half_jaw,
-        ],
-        axis=1,
-    )
+    arrays = grasps_from_corners(rects)
+    # the centre third along the closing axis, full jaw size across
+    inner = corners_of(arrays.centre, arrays.angle, arrays.length / 3.0, arrays.width)
     polygons = np.round(inner * float(1 << _FILL_SHIFT)).astype(np.int32)
 
     # Paint each rectangle's index + 1 into one label image (later ones overwrite), then look the
@@ -142,8 +109,8 @@ def render_targets(grasps: np.ndarray, size: int) -> np.ndarray:
         cv2.fillPoly(labels, [polygon], index, lineType=cv2.LINE_8, shift=_FILL_SHIFT)
     values = np.zeros((len(rects) + 1, 4), dtype=np.float32)  # row 0 = background
     values[1:, 0] = 1.0
-    values[1:, 1] = np.cos(2.0 * angles)
-    values[1:, 2] = np.sin(2.0 * angles)
-    values[1:, 3] = np.clip(lengths / width_scale(size), 0.0, 1.0)
+    values[1:, 1] = np.cos(2.0 * arrays.angle)
+    values[1:, 2] = np.sin(2.0 * arrays.angle)
+    values[1:, 3] = np.clip(arrays.length / width_scale(size), 0.0, 1.0)
     # (4, N + 1) table gathered by label: a contiguous (4, S, S) float32 array
     return np.take(np.ascontiguousarray(values.T), labels, axis=1)
