@@ -42,9 +42,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from flwr.common import log  # noqa: E402
 
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
-from mtf_grasp_app.data.loading import load_grasp_data  # noqa: E402
+from mtf_grasp_app.data.loading import load_data
+from tests.helpers import data_spec  # noqa: E402
 from mtf_grasp_app.grasp.models import build_model, count_parameters  # noqa: E402
-from mtf_grasp_app.grasp.training import configure_threads, evaluate, grasp_loss, train_local  # noqa: E402
+from mtf_grasp_app.grasp.threads import configure_threads  # noqa: E402
+from mtf_grasp_app.grasp.training import evaluate, grasp_loss, train_local  # noqa: E402
 
 DEFAULT_MODELS = ("ggcnn", "grconvnet", "equivariant")
 
@@ -146,8 +148,8 @@ def markdown_table(results: dict[str, dict], sizes: list[int], threads: list[int
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     started = time.perf_counter()
-    data = load_grasp_data(args.dataset, data_dir=args.data_dir, image_size=args.image_size,
-                           seed=args.seed)
+    data = load_data(data_spec(args.dataset, data_dir=args.data_dir, image_size=args.image_size,
+                           seed=args.seed))
     pool = len(data.train)
     sizes = sorted(set(args.train_sizes))
     if sizes[-1] > pool:

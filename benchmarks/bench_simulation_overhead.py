@@ -21,9 +21,10 @@ from flwr.app import ArrayRecord
 
 from mtf_grasp_app.settings import load_settings
 from mtf_grasp_app.data.dataset import GraspDataset
-from mtf_grasp_app.commands.flower_processes import read_run_config_args, simulate
+from mtf_grasp_app.commands.flower_processes import simulate
+from mtf_grasp_app.commands.options import read_run_config_args
 from mtf_grasp_app.federation.robot import evaluate_arrays, load_robot_data, new_model, train_robot
-from mtf_grasp_app.grasp.training import configure_threads
+from mtf_grasp_app.grasp.threads import configure_threads
 from strategies.aggregation import weighted_average
 from strategies.ranking import RobotReport, rank_robots
 
@@ -41,9 +42,9 @@ def plain_loop(config: dict, num_robots: int) -> float:
     for server_round in range(1, settings.num_server_rounds + 1):
         groups, sizes = [], []
         for top in ranking.top_level:
-            seed, _, _ = train_robot(settings, robots[top.node_id], arrays, settings.top_epochs, server_round, "top")
+            seed = train_robot(settings, robots[top.node_id], arrays, settings.top_epochs, server_round, "top").arrays
             members = [top.node_id] + [m.node_id for m in ranking.members(top.node_id)]
-            models = [train_robot(settings, robots[m], seed, settings.low_epochs, server_round, "local")[0]
+            models = [train_robot(settings, robots[m], seed, settings.low_epochs, server_round, "local").arrays
                       for m in members]
             weights = [robots[m].num_examples for m in members]
             groups.append(weighted_average(models, weights))

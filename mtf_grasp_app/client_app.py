@@ -19,14 +19,19 @@ import os
 import time
 
 import numpy as np
-import torch._dynamo  # noqa: F401  (see below)
+
+# The first optimiser a process creates imports torch._dynamo (seconds on a busy machine). Importing
+# it here, when the ClientApp loads, keeps that cost out of a robot's first training message, whose
+# reply a short phase-timeout would otherwise miss.
+import torch._dynamo  # noqa: F401
 from flwr.app import Array, ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 from flwr.common import log
 
 from mtf_grasp_app.settings import RunSettings, load_settings
 from mtf_grasp_app.federation.faults import fault_for
-from mtf_grasp_app.federation.robot import RobotData, evaluate_arrays, load_robot_data, train_robot
+from mtf_grasp_app.federation.logs import use_flower_console
+from mtf_grasp_app.federation.robot import Phase, RobotData, RobotUpdate, evaluate_arrays, load_robot_data, train_robot
 from mtf_grasp_app.grasp.threads import configure_threads
 from strategies.protocol import (
     AGGREGATION,
@@ -43,10 +48,7 @@ from strategies.protocol import (
 )
 from strategies.relay import aggregate_group
 
-# The first optimiser a process creates imports torch._dynamo (seconds on a busy machine). Importing
-# it here, when the ClientApp loads, keeps that cost out of a robot's first training message, whose
-# reply a short phase-timeout would otherwise miss.
-
+use_flower_console()
 app = ClientApp()
 
 # context.state keys
@@ -89,26 +91,31 @@ def _poisoned(arrays: ArrayRecord) -> ArrayRecord:
     return ArrayRecord({k: Array(np.full_like(v.numpy(), np.nan)) for k, v in arrays.items()})
 
 
-def _train_metrics(robot: RobotData, stats, normaliser: float) -> MetricRecord:
+def _train_metrics(robot: RobotData, update: RobotUpdate) -> MetricRecord:
     return MetricRecord({
         NUM_EXAMPLES: robot.num_examples,
-        NUM_STEPS: stats.num_steps,
-        NORMALISER: normaliser,
-        "train-loss": stats.loss,
-        "train-seconds": stats.seconds,
+        NUM_STEPS: update.stats.num_steps,
+        NORMALISER: update.normaliser,
+        "train-loss": update.stats.loss,
+        "train-seconds": update.stats.seconds,
     })
 
 
-def _train(message: Message, context: Context, action: str, phase: str) -> tuple[ArrayRecord, MetricRecord]:
+def _train(message: Message, context: Context, action: str, start: ArrayRecord,
+           phase: Phase) -> tuple[ArrayRecord, MetricRecord]:
+    """The one training recipe of every handler: the message's epochs from ``start`` on this robot's data.
+
+    Returns the model to reply with (NaN under an injected ``nan`` fault) and its metrics; the honest
+    model is kept as the robot's last local model.
+    """
     settings, robot = _robot(context)
     nan = _inject(settings, robot, message, action)
     epochs = int(_config(message)[EPOCHS])
-    arrays, stats, normaliser = train_robot(settings, robot, message.content[ARRAYS_KEY], epochs,
-                                            _round(message), phase)
-    context.state[LOCAL] = arrays
+    update = train_robot(settings, robot, start, epochs, _round(message), phase)
+    context.state[LOCAL] = update.arrays
     log(logging.INFO, "Robot %d %s round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.partition_id, action,
-        _round(message), epochs, stats.num_steps, stats.loss, stats.seconds)
-    return (_poisoned(arrays) if nan else arrays), _train_metrics(robot, stats, normaliser)
+        _round(message), epochs, update.stats.num_steps, update.stats.loss, update.stats.seconds)
+    return (_poisoned(update.arrays) if nan else update.arrays), _train_metrics(robot, update)
 
 
 @app.query()
@@ -127,14 +134,14 @@ def query(message: Message, context: Context) -> Message:
 @app.train()
 def train(message: Message, context: Context) -> Message:
     """Plain local training from the sent model."""
-    arrays, metrics = _train(message, context, "train", "local")
+    arrays, metrics = _train(message, context, "train", message.content[ARRAYS_KEY], Phase.LOCAL)
     return Message(RecordDict({ARRAYS_KEY: arrays, METRICS_KEY: metrics}), reply_to=message)
 
 
 @app.train("top")
 def train_top(message: Message, context: Context) -> Message:
     """Top-level robot: e_t epochs on the global model; the result is kept as the group's seed."""
-    arrays, metrics = _train(message, context, "train.top", "top")
+    arrays, metrics = _train(message, context, "train.top", message.content[ARRAYS_KEY], Phase.TOP)
     context.state[SEED] = arrays
     context.state[SEED_NORMALISER] = MetricRecord({NORMALISER: float(metrics[NORMALISER])})
     return Message(RecordDict({ARRAYS_KEY: arrays, METRICS_KEY: metrics}), reply_to=message)
@@ -145,17 +152,9 @@ def train_group(message: Message, context: Context) -> Message:
     """Top-level robot: e_r epochs continuing from its own seed; only metrics travel."""
     if SEED not in context.state:
         raise RuntimeError("train.group before train.top: this robot holds no seed")
-    settings, robot = _robot(context)
-    nan = _inject(settings, robot, message, "train.group")
-    epochs = int(_config(message)[EPOCHS])
-    arrays, stats, normaliser = train_robot(settings, robot, context.state[SEED], epochs,
-                                            _round(message), "local")
-    context.state[OWN] = _poisoned(arrays) if nan else arrays
-    context.state[LOCAL] = arrays
-    metrics = _train_metrics(robot, stats, normaliser)
+    arrays, metrics = _train(message, context, "train.group", context.state[SEED], Phase.LOCAL)
+    context.state[OWN] = arrays
     context.state[OWN_METRICS] = metrics
-    log(logging.INFO, "Robot %d train.group round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.partition_id,
-        _round(message), epochs, stats.num_steps, stats.loss, stats.seconds)
     return Message(RecordDict({METRICS_KEY: metrics}), reply_to=message)
 
 

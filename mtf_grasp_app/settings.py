@@ -8,25 +8,34 @@ key when a key is unknown or a value is invalid.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from mtf_grasp_app.data.loading import DATASETS, DataSpec
+from mtf_grasp_app.data.partitioning import PARTITIONINGS, PartitionSpec
+from mtf_grasp_app.data.splits import SPLITS
 from mtf_grasp_app.grasp.models import MODEL_NAMES
+from mtf_grasp_app.grasp.optim import OPTIMIZERS
+from strategies.mtf_grasp import RELAYS
+from strategies.ranking import GROUPINGS
 
-__all__ = ["ConfigError", "RunSettings", "STRATEGIES", "load_settings"]
+__all__ = ["CHOICES", "ConfigError", "EVALUATIONS", "RunSettings", "STRATEGIES", "load_settings"]
 
 STRATEGIES = ("mtf-avg", "mtf-nova", "fedavg", "fednova")
-_CHOICES = {
+EVALUATIONS = ("server", "robots")
+# Each choice list is owned by the module that implements it; only the two above live here.
+CHOICES = {
     "strategy": STRATEGIES,
-    "dataset": ("synthetic", "cornell", "jacquard"),
-    "partitioning": ("iid", "quantity", "class"),
+    "dataset": DATASETS,
+    "partitioning": PARTITIONINGS,
     "model": MODEL_NAMES,
-    "split": ("image-wise", "object-wise"),
-    "optimizer": ("adam", "sgd"),
-    "relay": ("client", "server"),
-    "grouping": ("balanced", "attribute"),
-    "evaluation": ("server", "robots"),
+    "split": SPLITS,
+    "optimizer": OPTIMIZERS,
+    "relay": RELAYS,
+    "grouping": GROUPINGS,
+    "evaluation": EVALUATIONS,
 }
 
 
@@ -96,6 +105,24 @@ class RunSettings:
         """``fedavg`` or ``fednova``, the rule of every tier."""
         return "fednova" if self.strategy.endswith("nova") else "fedavg"
 
+    @property
+    def data(self) -> DataSpec:
+        """The dataset, its preprocessing and its held-out split, as :func:`~mtf_grasp_app.data.loading.load_data` takes them."""
+        return DataSpec(self.dataset, self.data_dir, self.categories, self.image_size, self.crop_size, self.split,
+                        self.test_fraction, self.seed)
+
+    @property
+    def partition(self) -> PartitionSpec:
+        """How the training set is split over the robots."""
+        return PartitionSpec(self.partitioning, self.beta, self.alpha, self.num_top, self.seed)
+
+    def check_num_robots(self, num_robots: int) -> None:
+        """Stop with a ConfigError when ``num-top`` does not fit ``num_robots`` robots."""
+        if self.is_mtf and not 1 <= self.num_top < num_robots:
+            raise ConfigError("num-top", f"must be in [1, {num_robots - 1}] with {num_robots} robots, got {self.num_top}")
+        if self.partitioning == "quantity" and not 1 <= self.num_top < num_robots:
+            raise ConfigError("num-top", f"quantity skew needs 1 <= num-top < {num_robots}, got {self.num_top}")
+
     def to_run_config(self) -> dict[str, object]:
         """The settings as kebab-case run-config keys."""
         return {f.name.replace("_", "-"): getattr(self, f.name) for f in fields(self)}
@@ -120,6 +147,8 @@ def _coerce(key: str, value: object, default: object) -> object:
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(key, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(key, f"expected a finite number, got {value!r}")
         return float(value)
     if not isinstance(value, str):
         raise ConfigError(key, f"expected a string, got {value!r}")
@@ -127,7 +156,7 @@ def _coerce(key: str, value: object, default: object) -> object:
 
 
 def _check(s: RunSettings) -> None:
-    for key, choices in _CHOICES.items():
+    for key, choices in CHOICES.items():
         value = getattr(s, key)
         if value not in choices:
             raise ConfigError(key.replace("_", "-"), f"{value!r} is not one of {', '.join(choices)}")
@@ -175,22 +204,15 @@ def _check_paths(s: RunSettings) -> None:
         raise ConfigError("data-dir", f"folder {s.data_dir} does not exist")
     if s.categories and not Path(s.categories).expanduser().is_file():
         raise ConfigError("categories", f"file {s.categories} does not exist")
-    if s.inject_fault:
-        from mtf_grasp_app.federation.faults import parse_faults  # faults imports ConfigError from here
-
-        parse_faults(s.inject_fault)  # a malformed drill stops the run here, not in every robot
 
 
-def load_settings(run_config: Mapping[str, object], num_robots: int | None = None,
-                  check_paths: bool = True) -> RunSettings:
+def load_settings(run_config: Mapping[str, object], check_paths: bool = True) -> RunSettings:
     """Validate a Flower run config and return typed settings.
 
     Parameters
     ----------
     run_config : mapping
         ``context.run_config`` (kebab-case keys). Missing keys take the defaults.
-    num_robots : int, optional
-        Robots taking part, when known, to check ``num-top`` against them.
     check_paths : bool
         Check that the files the server reads exist (``resume-from``, and with
         ``evaluation = "server"`` the dataset). Robots pass False: a robot reads the data its
@@ -213,9 +235,4 @@ def load_settings(run_config: Mapping[str, object], num_robots: int | None = Non
     _check(settings)
     if check_paths:
         _check_paths(settings)
-    if num_robots is not None:
-        if settings.is_mtf and not 1 <= settings.num_top < num_robots:
-            raise ConfigError("num-top", f"must be in [1, {num_robots - 1}] with {num_robots} robots, got {settings.num_top}")
-        if settings.partitioning == "quantity" and not 1 <= settings.num_top < num_robots:
-            raise ConfigError("num-top", f"quantity skew needs 1 <= num-top < {num_robots}, got {settings.num_top}")
     return settings

@@ -50,8 +50,9 @@ def message_types(grid: LocalGrid) -> set[str]:
         ({"strategy": "fedprox"}, "strategy", "'fedprox' is not one of mtf-avg, mtf-nova, fedavg, fednova"),
         ({"min-updates": 0}, "min-updates", "must be >= 1, got 0"),
         ({"phase-timeout": 0.0}, "phase-timeout", "must be > 0, got 0.0"),
-        ({"inject-fault": "3:two:error"}, "inject-fault", "clause '3:two:error': ROBOT and ROUND must be integers"),
-        ({"inject-fault": "3:1:explode"}, "inject-fault", "KIND must be error, sleep=S or nan"),
+        ({"lr": float("nan")}, "lr", "expected a finite number, got nan"),
+        ({"lambda-dds": float("inf")}, "lambda-dds", "expected a finite number, got inf"),
+        ({"node-timeout": float("nan")}, "node-timeout", "expected a finite number, got nan"),
         ({"image-size": 44}, "image-size", "must be a multiple of 8, got 44"),
         ({"model": "equivariant", "image-size": 20}, "image-size", "must be a multiple of 8, got 20"),
         ({"model": "resnet"}, "model", "'resnet' is not one of ggcnn-lite, ggcnn, grconvnet, equivariant"),
@@ -84,10 +85,10 @@ def test_missing_paths_name_key_and_path(tmp_path):
 @pytest.mark.parametrize("num_top", [4, 5])
 def test_num_top_at_least_the_number_of_robots(num_top):
     with pytest.raises(ConfigError) as caught:
-        load_settings({"num-top": num_top}, num_robots=4)
+        load_settings({"num-top": num_top}).check_num_robots(4)
     assert str(caught.value) == f"run config 'num-top': must be in [1, 3] with 4 robots, got {num_top}"
     # vanilla strategies do not use num-top, except for the quantity skew's robot tier
-    assert load_settings({"num-top": num_top, "strategy": "fedavg", "partitioning": "iid"}, num_robots=4)
+    load_settings({"num-top": num_top, "strategy": "fedavg", "partitioning": "iid"}).check_num_robots(4)
 
 
 # ---------------------------------------------------------------------------- through the ServerApp
@@ -165,7 +166,7 @@ def test_partitioning_that_leaves_robots_without_samples_stops_before_training(t
 
 
 def test_single_class_robots_score_dds_one_with_a_warning(tiny_synthetic, tmp_path, caplog, monkeypatch):
-    monkeypatch.setattr(robot_module, "_CACHE", {})  # load (and warn) afresh
+    robot_module._robot_data.cache_clear()  # load (and warn) afresh
     # alpha = 0 with 7 robots and 7 classes: each class lives on one robot only
     config = run_config(tiny_synthetic, tmp_path, "unused", partitioning="class", alpha=0.0)
     grid = LocalGrid(client_app, node_configs(7), config)

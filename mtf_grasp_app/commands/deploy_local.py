@@ -38,15 +38,14 @@ from pathlib import Path
 
 from flwr.common import log
 
+from mtf_grasp_app.commands.options import add_run_config_option, read_run_config_args
 from mtf_grasp_app.commands.flower_processes import (
     APP_DIR,
     CONNECTION,
-    add_run_config_option,
     FlowerProcesses,
     flower_env,
     flwr_run,
     free_port,
-    read_run_config_args,
     write_connection,
 )
 

@@ -43,7 +43,10 @@ from typing import Any
 
 from flwr.common import log
 
-from mtf_grasp_app.settings import RunSettings
+from mtf_grasp_app.commands import flower_processes
+from mtf_grasp_app.commands.options import read_run_config_args
+from mtf_grasp_app.data.loading import load_data
+from mtf_grasp_app.settings import RunSettings, load_settings
 
 __all__ = ["GRIDS", "DEFAULT_PROFILE", "PAPER_NUM_TOP", "PAPER_LAMBDAS", "Cell", "grid_cells", "cell_state",
            "load_profile", "prepare_data", "select_cells", "run_grid", "configure_parser", "run"]
@@ -188,14 +191,10 @@ def prepare_data(run_config: Mapping[str, object]) -> None:
     (two minutes on 2 cores for the built-in set at 32 px), long enough for the ServerApp's query
     to time out (``node-timeout``). The preprocessing cache does not depend on the seed.
     """
-    from mtf_grasp_app.settings import load_settings
-    from mtf_grasp_app.data.loading import load_grasp_data
-
     keys = ("dataset", "data-dir", "categories", "image-size", "crop-size", "split", "test-fraction")
     s = load_settings({k: v for k, v in run_config.items() if k in keys})
     log(logging.INFO, "Preparing the %s dataset at %d px (cached for every cell)", s.dataset, s.image_size)
-    load_grasp_data(s.dataset, s.data_dir or None, s.categories or None, s.image_size, s.crop_size, s.split,
-                    s.test_fraction, s.seed)
+    load_data(s.data)
 
 
 def run_grid(cells: Sequence[Cell], out: Path, profile: Mapping[str, object] | None = None,
@@ -227,8 +226,6 @@ def run_grid(cells: Sequence[Cell], out: Path, profile: Mapping[str, object] | N
         ``would-run``), ``seconds`` and ``flower-status`` where it ran.
     """
     if simulate_fn is None:
-        from mtf_grasp_app.commands import flower_processes
-
         simulate_fn = flower_processes.simulate
     out = Path(out).expanduser().resolve()
     if not dry_run and any(cell_state(out, c) != "completed" for c in cells):
@@ -293,7 +290,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the grid; exit status 1 if any cell failed."""
-    from mtf_grasp_app.commands.flower_processes import read_run_config_args
 
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     cells = select_cells(grid_cells(args.grid, seeds), args.cells)

@@ -30,7 +30,7 @@ from pathlib import Path
 from flwr.common import log
 
 __all__ = ["APP_DIR", "flower_env", "write_connection", "FlowerProcesses", "flwr_run", "run_status",
-           "free_port", "read_run_config_args", "add_run_config_option", "simulate"]
+           "free_port", "simulate"]
 
 APP_DIR = Path(__file__).resolve().parents[2]  # the folder holding pyproject.toml
 CONNECTION = "mtf-grasp"
@@ -293,27 +293,3 @@ def simulate(run_config: Mapping[str, object], num_robots: int = 7,
                                   log_path=work_dir / "flwr-run.log")
     log(logging.INFO, "Run %d ended %s (logs in %s)", run_id, status, work_dir)
     return status, work_dir
-
-
-def read_run_config_args(items: Sequence[str]) -> dict[str, object]:
-    """Merge ``--run-config`` arguments, in order: TOML files and ``KEY=VALUE`` pairs (``flwr run``
-    accepts one kind or the other, not both, so they are merged here)."""
-    values: dict[str, object] = {}
-    for item in items:
-        path = Path(item)
-        if path.suffix == ".toml" or path.is_file():
-            if not path.is_file():
-                raise FileNotFoundError(f"--run-config: no file {path}")
-            values.update(tomllib.loads(path.read_text()))
-        elif "=" in item:
-            key, value = item.split("=", 1)
-            values[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
-        else:
-            raise ValueError(f"--run-config {item!r}: expected a TOML file or KEY=VALUE")
-    return values
-
-
-def add_run_config_option(parser: argparse.ArgumentParser) -> None:
-    """The ``--run-config FILE|K=V`` option shared by the commands that start a run."""
-    parser.add_argument("--run-config", action="append", default=[], metavar="FILE|K=V",
-                        help="a TOML file of run-config overrides, or KEY=VALUE (TOML value); repeatable")

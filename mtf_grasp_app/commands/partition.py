@@ -28,10 +28,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from mtf_grasp_app.data.partitioning import PARTITIONINGS, class_counts, format_partition_table, partition
+from mtf_grasp_app.commands.options import add_run_config_option, add_setting_options, settings_from_args
+from mtf_grasp_app.data.categories import read_categories_csv, write_categories_csv
+from mtf_grasp_app.data.cornell import read_cornell
+from mtf_grasp_app.data.loading import load_data
+from mtf_grasp_app.data.partitioning import format_partition_table, shares
+from mtf_grasp_app.settings import RunSettings
+from strategies.ranking import RobotReport, data_distribution_score, rank_robots
 
 __all__ = ["PartitionView", "compute_partition", "ranking_rows", "format_ranking", "write_robot_folders",
            "configure_parser", "run"]
+
+# The run-config keys that change the split, offered as flags too (`--beta 0.7`).
+_SETTING_FLAGS = ("partitioning", "beta", "alpha", "num-top", "lambda-dds", "lambda-dqs", "dataset", "data-dir",
+                  "categories", "split", "test-fraction", "image-size", "seed")
 
 # Files of one Cornell sample, by suffix after the sample id; r.png and cpos.txt are required.
 _SAMPLE_SUFFIXES = ("r.png", "d.tiff", "cpos.txt", "cneg.txt", ".txt")
@@ -53,6 +63,8 @@ class PartitionView:
         Training-set rows of each robot.
     source : Path
         Dataset folder.
+    class_counts : list of list of int
+        ``class_counts[r][c]``: samples of class ``c`` on robot ``r``.
     """
 
     classes: tuple[str, ...]
@@ -63,29 +75,20 @@ class PartitionView:
     parts: list[list[int]]
     source: Path
 
-    def counts(self) -> list[list[int]]:
-        """``counts[r][c]``: samples of class ``c`` on robot ``r``."""
-        return [class_counts(self.labels, part, self.classes) for part in self.parts]
+    class_counts: list[list[int]]
 
 
-def compute_partition(partitioning: str = "quantity", num_robots: int = 7, *, beta: float = 0.5,
-                      alpha: float = 0.5, num_top: int = 2, seed: int = 0, dataset: str = "synthetic",
-                      data_dir: str | Path | None = None, categories: str | Path | None = None,
-                      image_size: int = 96, crop_size: int = 224, split: str = "image-wise",
-                      test_fraction: float = 0.1) -> PartitionView:
-    """Load the dataset as the robots do and partition its training set.
+def compute_partition(settings: RunSettings, num_robots: int) -> PartitionView:
+    """Load the dataset and split its training set exactly as the robots of a run with ``settings`` do.
 
-    Parameters mirror the run-config keys of the same names (``num_robots`` = the simulation's
-    SuperNodes); see :func:`mtf_grasp_app.data.partitioning.partition`.
+    ``num_robots`` is the run's number of robots (the simulation's SuperNodes).
     """
-    from mtf_grasp_app.data.loading import load_grasp_data
-
-    data = load_grasp_data(dataset, data_dir, categories, image_size, crop_size, split, test_fraction, seed)
-    labels = list(data.train_categories)
-    parts = partition(labels, num_robots, partitioning, beta=beta, alpha=alpha, num_top=num_top,
-                      classes=data.classes, seed=seed)
-    return PartitionView(tuple(data.classes), labels, list(data.train.sample_ids), list(data.test.sample_ids),
-                         list(data.test.categories or []), parts, Path(data.source))
+    data = load_data(settings.data)
+    robot_shares = shares(data, settings.partition, num_robots)
+    return PartitionView(tuple(data.classes), list(data.train_categories), list(data.train.sample_ids),
+                         list(data.test.sample_ids), list(data.test.categories or []),
+                         [list(share.rows) for share in robot_shares], Path(data.source),
+                         [list(share.class_counts) for share in robot_shares])
 
 
 def ranking_rows(counts: Sequence[Sequence[int]], num_top: int = 2, lambda_dds: float = 0.5,
@@ -95,8 +98,6 @@ def ranking_rows(counts: Sequence[Sequence[int]], num_top: int = 2, lambda_dds: 
     Returns one row per robot, in robot order: ``robot``, ``samples``, ``dds``, ``dqs``,
     ``importance``, ``rank`` (1 = most important), ``tier`` and ``group`` (its top-level robot).
     """
-    from strategies.ranking import RobotReport, data_distribution_score, rank_robots
-
     reports = [RobotReport(node_id=r + 1, key=str(r), num_examples=int(sum(c)), dds=data_distribution_score(c))
                for r, c in enumerate(counts)]
     ranking = rank_robots(reports, num_top=num_top, lambda_dds=lambda_dds, lambda_dqs=lambda_dqs)
@@ -142,8 +143,6 @@ def _z_lines(source: Path) -> dict[str, list[str]]:
 
 def _write_folder(folder: Path, sample_ids: Sequence[str], labels: Sequence[str], source: Path,
                   files: dict[str, list[Path]], z_lines: dict[str, list[str]], copy: bool) -> None:
-    from mtf_grasp_app.data.categories import write_categories_csv
-
     folder.mkdir(parents=True)
     for sample_id in sample_ids:
         if sample_id not in files:
@@ -204,9 +203,6 @@ def write_robot_folders(view: PartitionView, out: Path, copy: bool = False,
 
 def _check_folder(folder: Path, expected: int) -> None:
     """Read a written folder back with the Cornell reader and its categories file."""
-    from mtf_grasp_app.data.categories import read_categories_csv
-    from mtf_grasp_app.data.cornell import read_cornell
-
     records = read_cornell(folder)
     mapping = read_categories_csv(folder / "categories.csv")
     if len(records) != expected or {r.sample_id for r in records} != set(mapping):
@@ -215,22 +211,10 @@ def _check_folder(folder: Path, expected: int) -> None:
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    """``mtf-grasp partition``."""
-    parser.add_argument("--partitioning", choices=PARTITIONINGS, default="quantity")
-    parser.add_argument("--beta", type=float, default=0.5, help="quantity skew (default 0.5)")
-    parser.add_argument("--alpha", type=float, default=0.5, help="class non-IID share (default 0.5)")
+    """``mtf-grasp partition``: the run's own settings decide the split, as they do for its robots."""
+    add_run_config_option(parser)
+    add_setting_options(parser, _SETTING_FLAGS)
     parser.add_argument("--num-robots", type=int, default=7, help="robots n (default 7)")
-    parser.add_argument("--num-top", type=int, default=2, help="top-level robots j (default 2)")
-    parser.add_argument("--lambda-dds", type=float, default=0.5)
-    parser.add_argument("--lambda-dqs", type=float, default=0.5)
-    parser.add_argument("--dataset", default="synthetic", choices=("synthetic", "cornell", "jacquard"))
-    parser.add_argument("--data-dir", default=None, help="dataset folder (default: the built-in synthetic set)")
-    parser.add_argument("--categories", default=None, help="categories CSV or Cornell z.txt")
-    parser.add_argument("--split", default="image-wise", choices=("image-wise", "object-wise"))
-    parser.add_argument("--test-fraction", type=float, default=0.1)
-    parser.add_argument("--image-size", type=int, default=96,
-                        help="preprocessing size used to load the data (does not change the split)")
-    parser.add_argument("--seed", type=int, default=0, help="run seed: test split and partition (default 0)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="write one Cornell-layout folder per robot and test/ for the server")
     parser.add_argument("--copy", action="store_true", help="copy the files instead of symlinking them")
@@ -238,20 +222,21 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Print the table and ranking; optionally write the folders."""
-    view = compute_partition(args.partitioning, args.num_robots, beta=args.beta, alpha=args.alpha,
-                             num_top=args.num_top, seed=args.seed, dataset=args.dataset, data_dir=args.data_dir,
-                             categories=args.categories, image_size=args.image_size, split=args.split,
-                             test_fraction=args.test_fraction)
-    skew = {"quantity": f"beta={args.beta:g}, j={args.num_top}", "class": f"alpha={args.alpha:g}", "iid": "iid"}
-    print(f"{args.partitioning} partitioning ({skew[args.partitioning]}), {args.num_robots} robots, seed {args.seed}: "
-          f"{len(view.labels)} training samples, {len(view.test_ids)} test samples ({view.source})")
+    settings = settings_from_args(args, _SETTING_FLAGS)
+    view = compute_partition(settings, args.num_robots)
+    skew = {"quantity": f"beta={settings.beta:g}, j={settings.num_top}", "class": f"alpha={settings.alpha:g}",
+            "iid": "iid"}
+    print(f"{settings.partitioning} partitioning ({skew[settings.partitioning]}), {args.num_robots} robots, "
+          f"seed {settings.seed}: {len(view.labels)} training samples, {len(view.test_ids)} test samples "
+          f"({view.source})")
     print(format_partition_table(view.labels, view.parts, view.classes))
-    rows = ranking_rows(view.counts(), args.num_top, args.lambda_dds, args.lambda_dqs)
-    print(f"\nMTF-Grasp ranking (lambda_DDS={args.lambda_dds:g}, lambda_DQS={args.lambda_dqs:g}, j={args.num_top}):")
+    rows = ranking_rows(view.class_counts, settings.num_top, settings.lambda_dds, settings.lambda_dqs)
+    print(f"\nMTF-Grasp ranking (lambda_DDS={settings.lambda_dds:g}, lambda_DQS={settings.lambda_dqs:g}, "
+          f"j={settings.num_top}):")
     print(format_ranking(rows))
     if args.out is not None:
-        parameters = {k: getattr(args, k) for k in ("partitioning", "beta", "alpha", "num_robots", "num_top",
-                                                    "dataset", "split", "test_fraction", "seed")}
+        parameters = {"num-robots": args.num_robots, **{k: v for k, v in settings.to_run_config().items() if k in (
+            "partitioning", "beta", "alpha", "num-top", "dataset", "split", "test-fraction", "seed")}}
         folders = write_robot_folders(view, args.out, copy=args.copy, parameters=parameters, ranking=rows)
         for folder, part in zip(folders, view.parts, strict=True):
             _check_folder(folder, len(part))

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mtf_grasp_app.commands.flower_processes import add_run_config_option, read_run_config_args, simulate
+from mtf_grasp_app.commands.flower_processes import simulate
+from mtf_grasp_app.commands.options import add_run_config_option, read_run_config_args
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

@@ -30,7 +30,7 @@ from flwr.common import log
 from torch import nn
 
 from mtf_grasp_app.data.dataset import GraspDataset
-from mtf_grasp_app.data.loading import DATASETS, DataSplits, load_grasp_data
+from mtf_grasp_app.data.loading import DATASETS, DataSpec, DataSplits, load_data
 from mtf_grasp_app.data.splits import SPLITS
 
 __all__ = [
@@ -240,10 +240,8 @@ def train_central(
         "zoom": None if zoom is None else list(zoom),
     }
     started = time.perf_counter()
-    data = load_grasp_data(
-        dataset, data_dir, categories, image_size=image_size, crop_size=crop_size,
-        split=split, test_fraction=test_fraction, seed=seed,
-    )
+    data = load_data(DataSpec(dataset, str(data_dir or ""), str(categories or ""), image_size, crop_size, split,
+                               test_fraction, seed))
     train_set = GraspDataset(data.train, augment=augment, zoom=zoom, seed=seed)
     test_set = GraspDataset(data.test, augment=False)
 

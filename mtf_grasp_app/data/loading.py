@@ -1,6 +1,7 @@
 """The one entry point to grasp data: read, categorise, preprocess (cached) and split.
 
-Every command and the Flower app call :func:`load_grasp_data`; nothing else reads datasets.
+Every command and the Flower app call :func:`load_data` with a :class:`DataSpec` (the settings'
+``data`` view); nothing else reads datasets.
 
 Datasets and where their categories come from:
 
@@ -17,26 +18,70 @@ Datasets and where their categories come from:
   ``categories`` CSV, else ``data_dir/categories.csv``, else the object (ShapeNet) id.
 
 The test set is held out first (:mod:`mtf_grasp_app.data.splits`), on the whole dataset; only the
-training part is ever partitioned to robots. Results are memoised in-process by their arguments,
-so simulated robots sharing a process load and split the data once.
+training part is ever partitioned to robots. Results are memoised in-process by their spec (with
+its paths resolved), so simulated robots sharing a process load and split the data once.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-
-from flwr.common import log
 
 from mtf_grasp_app.data.preprocess import PreparedArrays, prepare
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.splits import SPLITS, split_indices
 
-__all__ = ["DATASETS", "DataSplits", "clear_loaded", "load_grasp_data"]
+__all__ = ["DATASETS", "DataSpec", "DataSplits", "clear_loaded", "load_data"]
 
-#: Dataset names :func:`load_grasp_data` accepts.
+logger = logging.getLogger(__name__)
+
+#: Dataset names :func:`load_data` accepts.
 DATASETS = ("synthetic", "cornell", "jacquard")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Which samples, preprocessed how, split how: everything :func:`load_data` needs.
+
+    Attributes
+    ----------
+    dataset : {"synthetic", "cornell", "jacquard"}
+        Which reader to use (see the module docstring).
+    data_dir : str
+        Dataset folder; required for ``"cornell"`` and ``"jacquard"``; empty for ``"synthetic"``
+        means the built-in set in the cache.
+    categories : str
+        Categories file (``*.csv``, or Cornell's ``z.txt``); empty: see the module docstring.
+    image_size : int
+        Model input side.
+    crop_size : int
+        Cornell-style crop side in original pixels; ignored for Jacquard.
+    split : {"image-wise", "object-wise"}
+        Held-out protocol.
+    test_fraction : float
+        Share of samples held out for testing.
+    seed : int
+        Seed of the image-wise shuffle.
+    """
+
+    dataset: str
+    data_dir: str
+    categories: str
+    image_size: int
+    crop_size: int
+    split: str
+    test_fraction: float
+    seed: int
+
+    def resolved(self) -> DataSpec:
+        """The same spec with absolute paths, so one folder named two ways is loaded once."""
+        def resolve(path: str) -> str:
+            return str(Path(path).expanduser().resolve()) if path else ""
+
+        return dataclasses.replace(self, data_dir=resolve(self.data_dir), categories=resolve(self.categories))
 
 
 @dataclass(frozen=True)
@@ -66,16 +111,13 @@ class DataSplits:
     source: Path
 
 
-_LOADED: dict[tuple[object, ...], DataSplits] = {}
-
-
 def clear_loaded() -> None:
-    """Forget the in-process memo of :func:`load_grasp_data` (e.g. after files changed)."""
-    _LOADED.clear()
+    """Forget the in-process memo of :func:`load_data` (e.g. after files changed)."""
+    _load_resolved.cache_clear()
 
 
-def _existing_dir(data_dir: str | Path | None, dataset: str) -> Path:
-    if data_dir is None:
+def _existing_dir(data_dir: str, dataset: str) -> Path:
+    if not data_dir:
         raise ValueError(f"dataset {dataset!r} needs data_dir (the dataset folder); none was given")
     path = Path(data_dir).expanduser()
     if not path.is_dir():
@@ -99,12 +141,12 @@ def _mapping_from_file(path: Path, dataset: str) -> dict[str, str]:
 
 
 def _categories(
-    records: list[SampleFiles], dataset: str, root: Path, categories: str | Path | None
+    records: list[SampleFiles], dataset: str, root: Path, categories: str
 ) -> tuple[list[str], str]:
     """Category per record and a description of where they came from."""
     from mtf_grasp_app.data.categories import assign_categories
 
-    if categories is not None:
+    if categories:
         candidates = [Path(categories).expanduser()]
     elif dataset == "jacquard":
         candidates = [root / "categories.csv"]
@@ -112,15 +154,12 @@ def _categories(
         candidates = [root / "categories.csv", root / "z.txt"]
     for index, path in enumerate(candidates):
         # An explicit file must exist; the defaults are only tried.
-        if categories is not None or path.is_file():
+        if categories or path.is_file():
             return assign_categories(records, _mapping_from_file(path, dataset), source=path), str(path)
     if dataset == "synthetic":
         raise FileNotFoundError(f"synthetic dataset {root} has no categories.csv")
-    log(
-        logging.WARNING,
-        f"{root}: no categories file ({' or '.join(p.name for p in candidates)}); each sample's "
-        "object id is used as its category",
-    )
+    logger.warning("%s: no categories file (%s); each sample's object id is used as its category",
+                   root, " or ".join(p.name for p in candidates))
     return [r.object_id for r in records], "object ids"
 
 
@@ -133,11 +172,11 @@ def _class_order(categories: list[str]) -> tuple[str, ...]:
     return tuple(sorted(present))
 
 
-def _read_records(dataset: str, data_dir: str | Path | None) -> tuple[list[SampleFiles], Path]:
+def _read_records(dataset: str, data_dir: str) -> tuple[list[SampleFiles], Path]:
     if dataset == "synthetic":
         from mtf_grasp_app.data.cornell import read_cornell
 
-        if data_dir is None:
+        if not data_dir:
             from mtf_grasp_app.data.synthetic import ensure_synthetic
 
             root = Path(ensure_synthetic(seed=0))
@@ -157,42 +196,18 @@ def _read_records(dataset: str, data_dir: str | Path | None) -> tuple[list[Sampl
     raise ValueError(f"unknown dataset {dataset!r}; expected one of {', '.join(DATASETS)}")
 
 
-def load_grasp_data(
-    dataset: str = "synthetic",
-    data_dir: str | Path | None = None,
-    categories: str | Path | None = None,
-    image_size: int = 96,
-    crop_size: int = 224,
-    split: str = "image-wise",
-    test_fraction: float = 0.1,
-    seed: int = 0,
-) -> DataSplits:
+def load_data(spec: DataSpec) -> DataSplits:
     """Load a grasp dataset, preprocessed (disk-cached) and split into train and test.
 
     Parameters
     ----------
-    dataset : {"synthetic", "cornell", "jacquard"}
-        Which reader to use (see the module docstring).
-    data_dir : str or Path or None
-        Dataset folder; required for ``"cornell"`` and ``"jacquard"``, optional for
-        ``"synthetic"`` (default: the built-in set in the cache).
-    categories : str or Path or None
-        Categories file (``*.csv``, or Cornell's ``z.txt``); default: see the module docstring.
-    image_size : int
-        Model input side (default 96).
-    crop_size : int
-        Cornell-style crop side in original pixels (default 224); ignored for Jacquard.
-    split : {"image-wise", "object-wise"}
-        Held-out protocol.
-    test_fraction : float
-        Share of samples held out for testing (default 0.1).
-    seed : int
-        Seed of the image-wise shuffle.
+    spec : DataSpec
+        The dataset, its preprocessing and its split (``RunSettings.data``).
 
     Returns
     -------
     DataSplits
-        The same object for the same arguments within one process.
+        The same object for the same spec within one process.
 
     Raises
     ------
@@ -201,48 +216,35 @@ def load_grasp_data(
     FileNotFoundError
         ``data_dir`` or the categories file does not exist.
     """
-    if dataset not in DATASETS:
-        raise ValueError(f"unknown dataset {dataset!r}; expected one of {', '.join(DATASETS)}")
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-    key = (
-        dataset,
-        None if data_dir is None else str(Path(data_dir).expanduser().resolve()),
-        None if categories is None else str(Path(categories).expanduser().resolve()),
-        int(image_size),
-        int(crop_size),
-        split,
-        float(test_fraction),
-        int(seed),
-    )
-    if key in _LOADED:
-        return _LOADED[key]
+    if spec.dataset not in DATASETS:
+        raise ValueError(f"unknown dataset {spec.dataset!r}; expected one of {', '.join(DATASETS)}")
+    if spec.split not in SPLITS:
+        raise ValueError(f"unknown split {spec.split!r}; expected one of {', '.join(SPLITS)}")
+    return _load_resolved(spec.resolved())
 
-    records, root = _read_records(dataset, data_dir)
+
+@functools.cache
+def _load_resolved(spec: DataSpec) -> DataSplits:
+    records, root = _read_records(spec.dataset, spec.data_dir)
     if not records:
-        raise ValueError(f"dataset {dataset!r} at {root} has no usable sample")
-    labels, label_source = _categories(records, dataset, root, categories)
+        raise ValueError(f"dataset {spec.dataset!r} at {root} has no usable sample")
+    labels, label_source = _categories(records, spec.dataset, root, spec.categories)
     prepared = prepare(
         records,
-        image_size=image_size,
-        crop_size=None if dataset == "jacquard" else crop_size,
+        image_size=spec.image_size,
+        crop_size=None if spec.dataset == "jacquard" else spec.crop_size,
         categories=labels,
     )
-    train_idx, test_idx = split_indices(split, prepared.object_ids, test_fraction, seed)
+    train_idx, test_idx = split_indices(spec.split, prepared.object_ids, spec.test_fraction, spec.seed)
     train, test = prepared.subset(train_idx), prepared.subset(test_idx)
     data = DataSplits(
         train=train,
         test=test,
         classes=_class_order(labels),
         train_categories=list(train.categories or []),
-        dataset=dataset,
+        dataset=spec.dataset,
         source=root,
     )
-    log(
-        logging.INFO,
-        f"{dataset} data {root}: {len(train)} train / {len(test)} test ({split}), "
-        f"{len(data.classes)} categories from {label_source}",
-    )
-    _LOADED[key] = data
+    logger.info("%s data %s: %d train / %d test (%s), %d categories from %s", spec.dataset, root, len(train),
+                len(test), spec.split, len(data.classes), label_source)
     return data
-

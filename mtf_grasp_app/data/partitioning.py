@@ -20,12 +20,55 @@ Worked example (n = 4 robots, j = 2, 10 samples of class A and 6 of class B):
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PARTITIONINGS", "partition", "class_counts", "format_partition_table"]
+from mtf_grasp_app.data.loading import DataSplits
+
+__all__ = ["PARTITIONINGS", "PartitionSpec", "RobotShare", "partition", "shares", "class_counts",
+           "format_partition_table"]
 
 PARTITIONINGS = ("iid", "quantity", "class")
+
+
+@dataclass(frozen=True)
+class PartitionSpec:
+    """How the training set is split over the robots (run-config keys of the same names).
+
+    Attributes
+    ----------
+    method : {"iid", "quantity", "class"}
+        Run-config ``partitioning``.
+    beta, alpha : float
+        Quantity skew and class non-IID parameters (see :func:`partition`).
+    num_top : int
+        ``j``: the robots a quantity skew favours.
+    seed : int
+        Shuffle seed within each class.
+    """
+
+    method: str
+    beta: float
+    alpha: float
+    num_top: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class RobotShare:
+    """One robot's part of the training set."""
+
+    rows: tuple[int, ...]  # rows of DataSplits.train
+    class_counts: tuple[int, ...]  # samples per class, in DataSplits.classes order
+
+
+def shares(data: DataSplits, spec: PartitionSpec, num_robots: int) -> list[RobotShare]:
+    """Every robot's share of ``data.train``: the one call behind robots, ``partition`` and ``report``."""
+    labels = data.train_categories
+    parts = partition(labels, num_robots, spec.method, beta=spec.beta, alpha=spec.alpha,
+                      num_top=spec.num_top, classes=data.classes, seed=spec.seed)
+    return [RobotShare(tuple(rows), tuple(class_counts(labels, rows, data.classes))) for rows in parts]
 
 
 def _deal(indices: np.ndarray, robots: Sequence[int], start: int, out: list[list[int]]) -> None:

@@ -14,11 +14,13 @@ A robot finds its data from its node config:
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+import functools
 import logging
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,26 +29,34 @@ from flwr.common import log
 
 from mtf_grasp_app.settings import RunSettings
 from mtf_grasp_app.data.dataset import GraspDataset
-from mtf_grasp_app.data.loading import DataSplits, load_grasp_data
+from mtf_grasp_app.data.loading import DataSpec, DataSplits, load_data
 from mtf_grasp_app.grasp.models import build_model
-from mtf_grasp_app.data.partitioning import class_counts, partition
+from mtf_grasp_app.data.partitioning import PartitionSpec, class_counts, shares
 from mtf_grasp_app.grasp.training import EvalStats, TrainStats, evaluate, train_local
 from strategies.aggregation import fednova_normaliser
 from strategies.ranking import data_distribution_score
 
-__all__ = ["RobotData", "load_robot_data", "derive_seed", "new_model", "model_from_arrays",
-           "train_robot", "evaluate_arrays"]
+__all__ = ["Phase", "RobotData", "load_robot_data", "derive_seed", "new_model", "model_from_arrays",
+           "train_robot", "RobotUpdate", "evaluate_arrays"]
 
-_PHASES = {"top": 1, "local": 2, "init": 3}
+class Phase(enum.StrEnum):
+    """What a training seed is for: a top-level robot's e_t epochs, any robot's own epochs, init."""
+
+    TOP = "top"
+    LOCAL = "local"
+    INIT = "init"
 
 
-def derive_seed(seed: int, server_round: int, robot: int, phase: str) -> int:
+_PHASE_IDS = {Phase.TOP: 1, Phase.LOCAL: 2, Phase.INIT: 3}  # part of the seed: never renumber
+
+
+def derive_seed(seed: int, server_round: int, robot: int, phase: Phase) -> int:
     """A training seed that depends only on the run seed, the round, the robot and the phase.
 
     Plain training and a top-level robot's continued training share the phase ``local``, so the
     same robot in the same round draws the same batches and augmentations either way.
     """
-    state = np.random.SeedSequence([int(seed), int(server_round), int(robot), _PHASES[phase]])
+    state = np.random.SeedSequence([int(seed), int(server_round), int(robot), _PHASE_IDS[Phase(phase)]])
     return int(state.generate_state(1, dtype=np.uint32)[0])
 
 
@@ -76,62 +86,54 @@ class RobotData:
         return GraspDataset(self.data.train, list(self.train_rows), augment=settings.augment, seed=seed)
 
 
-_CACHE: dict[tuple[object, ...], RobotData] = {}
-
-
-def _data_args(settings: RunSettings, node_config: Mapping[str, object]) -> dict[str, object]:
-    data_dir = node_config.get("data-dir", settings.data_dir) or None
-    categories = node_config.get("categories", settings.categories) or None
-    return {
-        "dataset": str(node_config.get("dataset", settings.dataset)),
-        "data_dir": data_dir,
-        "categories": categories,
-        "image_size": settings.image_size,
-        "crop_size": settings.crop_size,
-        "split": settings.split,
-        "test_fraction": settings.test_fraction,
-        "seed": settings.seed,
-    }
-
-
 def load_robot_data(settings: RunSettings, node_config: Mapping[str, object]) -> RobotData:
-    """The robot's data as its node config describes it (memoised per process)."""
-    own_folder = "data-dir" in node_config
-    if own_folder:
-        robot, num_robots = int(node_config.get("partition-id", -1)), 1
+    """The robot's data as its node config describes it (memoised per process).
+
+    Raises
+    ------
+    ValueError
+        The node config names neither a data folder nor a valid partition.
+    """
+    spec = settings.data
+    if "data-dir" in node_config:
+        # its own folder: the node may name its dataset and categories too
+        spec = dataclasses.replace(
+            spec,
+            dataset=str(node_config.get("dataset", spec.dataset)),
+            data_dir=str(node_config["data-dir"]),
+            categories=str(node_config.get("categories", spec.categories)),
+        )
+        return _robot_data(spec.resolved(), None, int(node_config.get("partition-id", -1)), 1)
+    if "partition-id" not in node_config or "num-partitions" not in node_config:
+        raise ValueError(
+            "node config needs either 'data-dir' or 'partition-id' and 'num-partitions', "
+            f"got {dict(node_config)}"
+        )
+    partition_id, num_robots = int(node_config["partition-id"]), int(node_config["num-partitions"])
+    if not 0 <= partition_id < num_robots:
+        raise ValueError(f"node config 'partition-id' {partition_id} is outside 0..{num_robots - 1}")
+    return _robot_data(spec.resolved(), settings.partition, partition_id, num_robots)
+
+
+@functools.cache
+def _robot_data(spec: DataSpec, partition_spec: PartitionSpec | None, partition_id: int,
+                num_robots: int) -> RobotData:
+    """A robot's share: all of ``spec``'s training set (own folder, ``partition_spec`` None) or its part."""
+    data = load_data(spec)
+    if partition_spec is None:
+        rows = tuple(range(len(data.train)))
+        counts = tuple(class_counts(data.train_categories, rows, data.classes))
+        # Robots with their own folder and no partition id must still draw different batches: their
+        # seeds derive from the folder's path instead (stable across runs, unlike a node id).
+        seed_id = partition_id if partition_id >= 0 else zlib.crc32(spec.data_dir.encode()) % 2**31
     else:
-        if "partition-id" not in node_config or "num-partitions" not in node_config:
-            raise ValueError(
-                "node config needs either 'data-dir' or 'partition-id' and 'num-partitions', "
-                f"got {dict(node_config)}"
-            )
-        robot, num_robots = int(node_config["partition-id"]), int(node_config["num-partitions"])
-        if not 0 <= robot < num_robots:
-            raise ValueError(f"node config 'partition-id' {robot} is outside 0..{num_robots - 1}")
-    args = _data_args(settings, node_config)
-    key = (tuple(sorted(args.items(), key=lambda kv: kv[0])), own_folder, robot, num_robots,
-           settings.partitioning, settings.beta, settings.alpha, settings.num_top)
-    if key in _CACHE:
-        return _CACHE[key]
-    data = load_grasp_data(**args)  # type: ignore[arg-type]
-    labels = data.train_categories
-    if own_folder:
-        rows = list(range(len(data.train)))
-    else:
-        parts = partition(labels, num_robots, settings.partitioning, beta=settings.beta,
-                          alpha=settings.alpha, num_top=settings.num_top, classes=data.classes,
-                          seed=settings.seed)
-        rows = parts[robot]
-    counts = class_counts(labels, rows, data.classes)
-    # Robots with their own folder and no partition id must still draw different batches: their
-    # seeds derive from the folder's path instead (stable across runs, unlike a node id).
-    seed_id = robot if robot >= 0 else zlib.crc32(str(Path(str(args["data_dir"])).resolve()).encode()) % 2**31
-    robot_data = RobotData(robot, data, tuple(rows), tuple(counts), GraspDataset(data.test, None, augment=False),
+        share = shares(data, partition_spec, num_robots)[partition_id]
+        rows, counts, seed_id = share.rows, share.class_counts, partition_id
+    robot_data = RobotData(partition_id, data, rows, counts, GraspDataset(data.test, None, augment=False),
                            seed_id=seed_id)
     if sum(1 for c in counts if c) == 1:
-        log(logging.WARNING, "Robot %d holds a single class (DDS 1.0)", robot)
-    log(logging.INFO, "Robot %d: %d training samples, class counts %s", robot, len(rows), counts)
-    _CACHE[key] = robot_data
+        log(logging.WARNING, "Robot %d holds a single class (DDS 1.0)", partition_id)
+    log(logging.INFO, "Robot %d: %d training samples, class counts %s", partition_id, len(rows), list(counts))
     return robot_data
 
 
@@ -148,12 +150,18 @@ def model_from_arrays(settings: RunSettings, arrays: ArrayRecord) -> torch.nn.Mo
     return model
 
 
-def train_robot(settings: RunSettings, robot: RobotData, arrays: ArrayRecord, epochs: int,
-                server_round: int, phase: str) -> tuple[ArrayRecord, TrainStats, float]:
-    """Train ``epochs`` epochs from ``arrays`` on the robot's data.
+@dataclass(frozen=True)
+class RobotUpdate:
+    """What one robot's local training produced."""
 
-    Returns the new model, the training statistics and FedNova's normaliser ``||a||_1``.
-    """
+    arrays: ArrayRecord  # the trained model
+    stats: TrainStats
+    normaliser: float  # FedNova's ||a||_1 for these steps
+
+
+def train_robot(settings: RunSettings, robot: RobotData, arrays: ArrayRecord, epochs: int,
+                server_round: int, phase: Phase) -> RobotUpdate:
+    """Train ``epochs`` epochs from ``arrays`` on the robot's data."""
     model = model_from_arrays(settings, arrays)
     seed = derive_seed(settings.seed, server_round, robot.seed_id, phase)
     # Anything drawing from torch's global generator (e.g. dropout) draws from this robot's seed,
@@ -164,7 +172,7 @@ def train_robot(settings: RunSettings, robot: RobotData, arrays: ArrayRecord, ep
                         optimizer=settings.optimizer, momentum=settings.momentum)
     momentum = settings.momentum if settings.optimizer == "sgd" else 0.0
     normaliser = fednova_normaliser(stats.num_steps, momentum=momentum)
-    return ArrayRecord(model.state_dict()), stats, normaliser
+    return RobotUpdate(ArrayRecord(model.state_dict()), stats, normaliser)
 
 
 def evaluate_arrays(settings: RunSettings, arrays: ArrayRecord, dataset: GraspDataset) -> EvalStats:

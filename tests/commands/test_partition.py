@@ -8,7 +8,9 @@ import pytest
 
 from mtf_grasp_app.commands import main
 from mtf_grasp_app.data.categories import read_categories_csv
-from mtf_grasp_app.data.loading import clear_loaded, load_grasp_data
+from mtf_grasp_app.data.loading import clear_loaded, load_data
+from tests.helpers import data_spec
+from mtf_grasp_app.settings import load_settings
 from mtf_grasp_app.commands.partition import compute_partition, format_ranking, ranking_rows, write_robot_folders
 from mtf_grasp_app.data.partitioning import format_partition_table, partition
 
@@ -37,11 +39,13 @@ def test_ranking_rows_lambdas_change_the_top_level():
 @pytest.fixture()
 def tiny_view(tiny_synthetic):
     clear_loaded()
-    return compute_partition("quantity", 4, beta=0.5, num_top=2, seed=0, data_dir=tiny_synthetic, image_size=32)
+    settings = load_settings({"partitioning": "quantity", "beta": 0.5, "num-top": 2, "seed": 0,
+                              "data-dir": str(tiny_synthetic), "image-size": 32})
+    return compute_partition(settings, 4)
 
 
 def test_compute_partition_matches_the_robots_view(tiny_view, tiny_synthetic):
-    data = load_grasp_data("synthetic", tiny_synthetic, image_size=32, seed=0)
+    data = load_data(data_spec("synthetic", tiny_synthetic, image_size=32, seed=0))
     assert tiny_view.labels == data.train_categories
     assert tiny_view.parts == partition(data.train_categories, 4, "quantity", beta=0.5, num_top=2,
                                         classes=data.classes, seed=0)
@@ -55,7 +59,7 @@ def test_command_prints_table_and_ranking(tiny_view, tiny_synthetic, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert format_partition_table(tiny_view.labels, tiny_view.parts, tiny_view.classes) in out
-    assert format_ranking(ranking_rows(tiny_view.counts(), 2)) in out
+    assert format_ranking(ranking_rows(tiny_view.class_counts, 2)) in out
     assert f"{len(tiny_view.labels)} training samples, {len(tiny_view.test_ids)} test samples" in out
 
 
@@ -70,11 +74,11 @@ def test_out_folders_read_back(tiny_view, tmp_path):
         assert all(p.is_symlink() for p in images)
         assert {p.name[:-5] for p in images} == set(expected)
         clear_loaded()
-        data = load_grasp_data("synthetic", folder, image_size=32, seed=0)  # what a SuperNode does
+        data = load_data(data_spec("synthetic", folder, image_size=32, seed=0))  # what a SuperNode does
         assert sorted(data.train.sample_ids + data.test.sample_ids) == sorted(expected)
         assert sorted(data.train_categories + list(data.test.categories)) == sorted(expected.values())
     clear_loaded()
-    test = load_grasp_data("synthetic", out / "test", image_size=32, seed=0)
+    test = load_data(data_spec("synthetic", out / "test", image_size=32, seed=0))
     assert sorted(test.train.sample_ids + test.test.sample_ids) == sorted(tiny_view.test_ids)
     manifest = json.loads((out / "partition.json").read_text())
     assert manifest["robots"]["robot-2"] == [tiny_view.train_ids[i] for i in tiny_view.parts[1]]

@@ -19,6 +19,7 @@ from mtf_grasp_app.commands.train_central import (
 )
 from mtf_grasp_app.commands import main
 from mtf_grasp_app.data import loading
+from tests.helpers import data_spec
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSplits
 from mtf_grasp_app.data.preprocess import PreparedArrays
@@ -70,7 +71,7 @@ def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny
 
     model, meta = load_checkpoint(out / "model.pt")
     assert (meta["model"], meta["image_size"], meta["crop_size"], meta["dataset"]) == ("ggcnn-lite", 32, 64, "synthetic")
-    data = loading.load_grasp_data("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2)
+    data = loading.load_data(data_spec("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2))
     reloaded = evaluate(model, GraspDataset(data.test), batch_size=32)
     assert reloaded.accuracy == summary["final_accuracy"]
     assert reloaded.loss == pytest.approx(summary["epochs"][-1]["test_loss"], rel=1e-5)
@@ -79,7 +80,7 @@ def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny
 def test_untrained_baseline_is_the_initial_model(tiny_dataset: Path):
     summary = train_central(data_dir=tiny_dataset, image_size=32, crop_size=64, epochs=0, test_fraction=0.2, seed=5)
     torch.manual_seed(5)
-    data = loading.load_grasp_data("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2, seed=5)
+    data = loading.load_data(data_spec("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2, seed=5))
     initial = evaluate(build_model(str(DEFAULTS["model"])), GraspDataset(data.test), batch_size=32)
     assert summary["baselines"]["untrained"]["test_loss"] == pytest.approx(initial.loss, rel=1e-6)
     assert summary["final_accuracy"] == initial.accuracy and summary["epochs"] == []

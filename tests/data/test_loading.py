@@ -11,7 +11,8 @@ import pytest
 
 from mtf_grasp_app.data import loading
 from mtf_grasp_app.data.dataset import GraspDataset, rotate_grasps, zoom_sample
-from mtf_grasp_app.data.loading import load_grasp_data
+from mtf_grasp_app.data.loading import load_data
+from tests.helpers import data_spec
 from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.metric import angle_difference
@@ -162,7 +163,7 @@ def _write_cornell(root: Path, n: int = 10, with_csv: bool = True) -> Path:
 
 def test_load_synthetic_layout_splits_and_categorises(tmp_path: Path):
     root = _write_cornell(tmp_path / "synth")
-    data = load_grasp_data("synthetic", data_dir=root, image_size=16, crop_size=32, test_fraction=0.2, seed=0)
+    data = load_data(data_spec("synthetic", data_dir=root, image_size=16, crop_size=32, test_fraction=0.2, seed=0))
     assert len(data.train) == 8 and len(data.test) == 2
     assert not set(data.train.sample_ids) & set(data.test.sample_ids)
     assert data.classes == ("wearables", "tools", "eatery")  # paper order
@@ -173,45 +174,45 @@ def test_load_synthetic_layout_splits_and_categorises(tmp_path: Path):
     assert data.train.inputs.shape == (8, 4, 16, 16)
     assert data.source == root and data.dataset == "synthetic"
     # memoised in-process
-    assert load_grasp_data("synthetic", data_dir=str(root), image_size=16, crop_size=32, test_fraction=0.2) is data
-    assert load_grasp_data("synthetic", data_dir=root, image_size=16, crop_size=32, test_fraction=0.2, seed=1) is not data
+    assert load_data(data_spec("synthetic", data_dir=str(root), image_size=16, crop_size=32, test_fraction=0.2)) is data
+    assert load_data(data_spec("synthetic", data_dir=root, image_size=16, crop_size=32, test_fraction=0.2, seed=1)) is not data
 
 
 def test_load_cornell_categories_by_file_name(tmp_path: Path):
     root = _write_cornell(tmp_path / "cornell", with_csv=False)
-    from_z = load_grasp_data("cornell", data_dir=root, categories=root / "objects_z.txt", image_size=16, crop_size=32)
+    from_z = load_data(data_spec("cornell", data_dir=root, categories=root / "objects_z.txt", image_size=16, crop_size=32))
     assert set(from_z.classes) == {"tools", "eatery", "wearables"}
-    from_ids = load_grasp_data("cornell", data_dir=root, image_size=16, crop_size=32, split="object-wise")
+    from_ids = load_data(data_spec("cornell", data_dir=root, image_size=16, crop_size=32, split="object-wise"))
     # no categories file: the object id (here each image is its own object) is the category
     assert from_ids.train_categories == from_ids.train.sample_ids
     assert from_ids.test.sample_ids == ["pcd0109"]
     with pytest.raises(ValueError, match="unknown format"):
         bad = root / "cats.json"
         bad.write_text("{}")
-        load_grasp_data("cornell", data_dir=root, categories=bad, image_size=16, crop_size=32)
+        load_data(data_spec("cornell", data_dir=root, categories=bad, image_size=16, crop_size=32))
     with pytest.raises(FileNotFoundError, match="missing.csv"):
-        load_grasp_data("cornell", data_dir=root, categories=root / "missing.csv", image_size=16, crop_size=32)
+        load_data(data_spec("cornell", data_dir=root, categories=root / "missing.csv", image_size=16, crop_size=32))
 
 
-def test_load_grasp_data_errors_name_the_problem(tmp_path: Path):
+def test_load_data_errors_name_the_problem(tmp_path: Path):
     with pytest.raises(ValueError, match="unknown dataset 'coco'"):
-        load_grasp_data("coco")
+        load_data(data_spec("coco"))
     with pytest.raises(ValueError, match="'cornell' needs data_dir"):
-        load_grasp_data("cornell")
+        load_data(data_spec("cornell"))
     with pytest.raises(FileNotFoundError, match="nowhere"):
-        load_grasp_data("jacquard", data_dir=tmp_path / "nowhere")
+        load_data(data_spec("jacquard", data_dir=tmp_path / "nowhere"))
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no Cornell images"):
-        load_grasp_data("cornell", data_dir=tmp_path / "empty")
+        load_data(data_spec("cornell", data_dir=tmp_path / "empty"))
     with pytest.raises(ValueError, match="unknown split"):
-        load_grasp_data("cornell", data_dir=tmp_path / "empty", split="random")
+        load_data(data_spec("cornell", data_dir=tmp_path / "empty", split="random"))
     root = _write_cornell(tmp_path / "nocsv", with_csv=False)
     with pytest.raises(FileNotFoundError, match="no categories.csv"):
-        load_grasp_data("synthetic", data_dir=root)
+        load_data(data_spec("synthetic", data_dir=root))
 
 
 def test_load_real_jacquard_resizes_the_whole_image(jacquard_dir: Path):
-    data = load_grasp_data("jacquard", data_dir=jacquard_dir, image_size=32, test_fraction=0.2)
+    data = load_data(data_spec("jacquard", data_dir=jacquard_dir, image_size=32, test_fraction=0.2))
     assert len(data.train) == 4 and len(data.test) == 1
     np.testing.assert_array_equal(data.test.transforms[0], [0.0, 0.0, 32 / 1024])
     assert data.test.crop_size is None

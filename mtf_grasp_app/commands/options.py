@@ -1,0 +1,68 @@
+"""Command-line options shared by the ``mtf-grasp`` commands, all read into one :class:`RunSettings`.
+
+``--run-config FILE|K=V`` takes run-config overrides the way ``flwr run`` does; a command may also
+offer a few run-config keys as their own flags (``--beta 0.7``). Defaults and choices come from
+:class:`~mtf_grasp_app.settings.RunSettings` and its checks, never from the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tomllib
+from collections.abc import Sequence
+from dataclasses import fields
+from pathlib import Path
+
+from mtf_grasp_app.settings import CHOICES, RunSettings, load_settings
+
+__all__ = ["add_run_config_option", "add_setting_options", "read_run_config_args", "settings_from_args"]
+
+_DEFAULTS = RunSettings()
+_TYPES = {f.name.replace("_", "-"): type(getattr(_DEFAULTS, f.name)) for f in fields(RunSettings)}
+
+
+def add_run_config_option(parser: argparse.ArgumentParser) -> None:
+    """The ``--run-config FILE|K=V`` option of every command that starts or inspects a run."""
+    parser.add_argument("--run-config", action="append", default=[], metavar="FILE|K=V",
+                        help="a TOML file of run-config overrides, or KEY=VALUE (TOML value); repeatable")
+
+
+def add_setting_options(parser: argparse.ArgumentParser, keys: Sequence[str]) -> None:
+    """One ``--KEY`` flag per run-config key, with the settings' default and choices in its help."""
+    for key in keys:
+        kind = _TYPES[key]
+        default = getattr(_DEFAULTS, key.replace("-", "_"))
+        choices = CHOICES.get(key.replace("-", "_"))
+        help_text = f"run config {key} (default {default!r})"
+        if kind is bool:
+            parser.add_argument(f"--{key}", action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            parser.add_argument(f"--{key}", type=kind, default=None, choices=choices, help=help_text)
+
+
+def read_run_config_args(items: Sequence[str]) -> dict[str, object]:
+    """Merge ``--run-config`` arguments, in order: TOML files and ``KEY=VALUE`` pairs (``flwr run``
+    accepts one kind or the other, not both, so they are merged here)."""
+    values: dict[str, object] = {}
+    for item in items:
+        path = Path(item)
+        if path.suffix == ".toml" or path.is_file():
+            if not path.is_file():
+                raise FileNotFoundError(f"--run-config: no file {path}")
+            values.update(tomllib.loads(path.read_text()))
+        elif "=" in item:
+            key, value = item.split("=", 1)
+            values[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+        else:
+            raise ValueError(f"--run-config {item!r}: expected a TOML file or KEY=VALUE")
+    return values
+
+
+def settings_from_args(args: argparse.Namespace, keys: Sequence[str] = (), check_paths: bool = False) -> RunSettings:
+    """``--run-config`` overrides, then the given ``--KEY`` flags, validated as one run config."""
+    values = read_run_config_args(getattr(args, "run_config", []))
+    for key in keys:
+        value = getattr(args, key.replace("-", "_"))
+        if value is not None:
+            values[key] = value
+    return load_settings(values, check_paths=check_paths)
