@@ -30,9 +30,13 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+from mtf_grasp_app.data.categories import PAPER_CLASSES, assign_categories, categories_from_z_txt, read_categories_csv
+from mtf_grasp_app.data.cornell import read_cornell
+from mtf_grasp_app.data.jacquard import read_jacquard
 from mtf_grasp_app.data.preprocess import PreparedArrays, prepare
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.splits import SPLITS, split_indices
+from mtf_grasp_app.data.synthetic import ensure_synthetic
 
 __all__ = ["DATASETS", "DataSpec", "DataSplits", "clear_loaded", "load_data"]
 
@@ -127,8 +131,6 @@ def _existing_dir(data_dir: str, dataset: str) -> Path:
 
 def _mapping_from_file(path: Path, dataset: str) -> dict[str, str]:
     """Read a categories file, choosing the format by its name."""
-    from mtf_grasp_app.data.categories import categories_from_z_txt, read_categories_csv
-
     if not path.is_file():
         raise FileNotFoundError(f"categories file for dataset {dataset!r} not found: {path}")
     suffix = path.suffix.lower()
@@ -144,8 +146,6 @@ def _categories(
     records: list[SampleFiles], dataset: str, root: Path, categories: str
 ) -> tuple[list[str], str]:
     """Category per record and a description of where they came from."""
-    from mtf_grasp_app.data.categories import assign_categories
-
     if categories:
         candidates = [Path(categories).expanduser()]
     elif dataset == "jacquard":
@@ -164,8 +164,6 @@ def _categories(
 
 
 def _class_order(categories: list[str]) -> tuple[str, ...]:
-    from mtf_grasp_app.data.categories import PAPER_CLASSES
-
     present = set(categories)
     if present <= set(PAPER_CLASSES):
         return tuple(c for c in PAPER_CLASSES if c in present)
@@ -174,23 +172,15 @@ def _class_order(categories: list[str]) -> tuple[str, ...]:
 
 def _read_records(dataset: str, data_dir: str) -> tuple[list[SampleFiles], Path]:
     if dataset == "synthetic":
-        from mtf_grasp_app.data.cornell import read_cornell
-
         if not data_dir:
-            from mtf_grasp_app.data.synthetic import ensure_synthetic
-
             root = Path(ensure_synthetic(seed=0))
         else:
             root = _existing_dir(data_dir, dataset)
         return read_cornell(root), root
     if dataset == "cornell":
-        from mtf_grasp_app.data.cornell import read_cornell
-
         root = _existing_dir(data_dir, dataset)
         return read_cornell(root), root
     if dataset == "jacquard":
-        from mtf_grasp_app.data.jacquard import read_jacquard
-
         root = _existing_dir(data_dir, dataset)
         return read_jacquard(root, depth="perfect"), root
     raise ValueError(f"unknown dataset {dataset!r}; expected one of {', '.join(DATASETS)}")
