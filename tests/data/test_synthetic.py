@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 import pytest
 
-import mtf_grasp_app.data.synthetic.objects as synthetic
 from mtf_grasp_app.commands import main
 from mtf_grasp_app.data.categories import (
     PAPER_CLASS_COUNTS,
@@ -26,11 +25,15 @@ from mtf_grasp_app.data.cornell import read_cornell, read_rectangles
 from mtf_grasp_app.data.images import load_rgbd
 from mtf_grasp_app.data.synthetic import (
     MAX_OPENING,
+    SyntheticView,
     ensure_synthetic,
     generate_synthetic,
     iter_synthetic_views,
     scaled_class_counts,
+    writer,
 )
+from mtf_grasp_app.data.synthetic.objects import build_object
+from mtf_grasp_app.data.synthetic.scene import plan_objects
 from mtf_grasp_app.grasp.geometry import Grasp
 
 SMALL = (2, 3, 2, 2, 2, 2, 3)  # 16 images, every class present
@@ -116,6 +119,37 @@ def test_same_seed_same_bytes(tmp_path: Path, small_dataset: Path) -> None:
     assert _digest(other)["01/pcd0100r.png"] != _digest(small_dataset)["01/pcd0100r.png"]
 
 
+# Measured with the generator as it was before its split into objects/scene/writer (commit
+# ccc10ec, data/synthetic.py), seed 0, one image per class. A change of either value changes the
+# dataset that every default run trains on: bump GENERATOR_VERSION (the cache folder's name) and
+# measure them again.
+SEVEN_VIEWS_SHA256 = "125a9be75929165a5c4359f10b25bf4c4e5daba30ad227af4dc73708f245fec0"
+SEVEN_FILES_SHA256 = "33e1e5981e19ad740d8b70b77dea8ea6070402a33d89a93b9c6af43ae4378d22"
+
+
+def test_rendered_views_for_a_fixed_seed_are_pinned() -> None:
+    # Pixels, depth, mask and rectangles (rounded as the files write them), before any encoder.
+    digest = hashlib.sha256()
+    for view in iter_synthetic_views(seed=0, class_counts=(1,) * 7):
+        digest.update(
+            f"{view.sample_id} {view.object_id} {view.category} {view.description}"
+            f" {view.background_id}\n".encode()
+        )
+        for array in (view.rgb, view.depth, view.mask, np.round(view.positives, 3),
+                      np.round(view.negatives, 3)):
+            digest.update(np.ascontiguousarray(array).tobytes())
+    assert digest.hexdigest() == SEVEN_VIEWS_SHA256
+
+
+def test_written_files_for_a_fixed_seed_are_pinned(tmp_path: Path) -> None:
+    # If only this one fails, the PNG/TIFF encoders changed (an OpenCV upgrade), not the rendering.
+    out = generate_synthetic(tmp_path / "seven", seed=0, class_counts=(1,) * 7, progress=False)
+    files = _digest(out)
+    assert len(files) == 7 * 4 + 3  # four files per image, z.txt, categories.csv, synthetic.json
+    listing = "".join(f"{name} {sha}\n" for name, sha in files.items())
+    assert hashlib.sha256(listing.encode()).hexdigest() == SEVEN_FILES_SHA256
+
+
 def test_rectangles_inside_image_and_across_object() -> None:
     n_views = 0
     for view in iter_synthetic_views(seed=11, class_counts=(3, 4, 3, 3, 3, 3, 3)):
@@ -138,13 +172,13 @@ def test_rectangles_inside_image_and_across_object() -> None:
 def test_descriptions_map_back_to_their_class() -> None:
     for category in PAPER_CLASSES:
         for k in range(25):
-            model = synthetic._build_object(category, np.random.default_rng([3, k]))
+            model = build_object(category, np.random.default_rng([3, k]))
             assert classify_description(model.description) == category, model.description
             assert 3 <= len(model.grasps) <= 14
 
 
 def test_plan_follows_class_counts() -> None:
-    plan = synthetic._plan(0, PAPER_CLASS_COUNTS)
+    plan = plan_objects(0, PAPER_CLASS_COUNTS)
     per_class = Counter()
     for category, n_views in plan:
         assert 2 <= n_views <= 5
@@ -152,9 +186,9 @@ def test_plan_follows_class_counts() -> None:
     assert [per_class[c] for c in PAPER_CLASSES] == list(PAPER_CLASS_COUNTS)
     assert len({category for category, _ in plan[:20]}) >= 4  # classes interleaved, not in blocks
     with pytest.raises(ValueError, match="7 values"):
-        synthetic._plan(0, (1, 2))
+        plan_objects(0, (1, 2))
     with pytest.raises(ValueError, match="all zero"):
-        synthetic._plan(0, (0,) * 7)
+        plan_objects(0, (0,) * 7)
 
 
 def test_scaled_class_counts() -> None:
@@ -175,26 +209,41 @@ def test_existing_output_refused(tmp_path: Path) -> None:
 def test_interrupted_generation_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     written = []
 
-    def failing_write(folder: Path, view: synthetic.SyntheticView) -> None:
+    def failing_write(folder: Path, view: SyntheticView) -> None:
         if len(written) == 3:
             raise KeyboardInterrupt
         written.append(view.sample_id)
 
-    monkeypatch.setattr(synthetic, "_write_view", failing_write)
+    monkeypatch.setattr(writer, "_write_view", failing_write)
     with pytest.raises(KeyboardInterrupt):
         generate_synthetic(tmp_path / "data", class_counts=SMALL, progress=False)
     assert list(tmp_path.iterdir()) == []
 
 
+def test_progress_bar_off_a_terminal_is_one_plain_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    for forcing in ("FORCE_COLOR", "TTY_COMPATIBLE", "TTY_INTERACTIVE"):  # rich's overrides
+        monkeypatch.delenv(forcing, raising=False)
+    generate_synthetic(tmp_path / "shown", class_counts=(1,) * 7, progress=True)
+    shown = capsys.readouterr()
+    assert shown.out == ""
+    lines = shown.err.splitlines()
+    assert len(lines) == 1 and "synthetic grasp data" in lines[0] and "7/7" in lines[0]
+    assert "\x1b" not in shown.err and "\r" not in shown.err  # no cursor moves or colours in a log
+    generate_synthetic(tmp_path / "quiet", class_counts=(1,) * 7, progress=False)
+    assert capsys.readouterr().err == ""
+
+
 def test_ensure_synthetic_generates_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
-    real = synthetic.generate_synthetic
+    real = writer.generate_synthetic
 
     def small_generate(out: Path, seed: int = 0, **_: object) -> Path:
         calls.append(out)
         return real(out, seed=seed, class_counts=(1,) * 7, progress=False)
 
-    monkeypatch.setattr(synthetic, "generate_synthetic", small_generate)
+    monkeypatch.setattr(writer, "generate_synthetic", small_generate)
     first = ensure_synthetic(seed=2, root=tmp_path)
     assert first == tmp_path / "synthetic-v1-seed2"
     assert ensure_synthetic(seed=2, root=tmp_path) == first
@@ -204,7 +253,7 @@ def test_ensure_synthetic_generates_once(tmp_path: Path, monkeypatch: pytest.Mon
 
 def test_ensure_synthetic_uses_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MTF_GRASP_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(synthetic, "generate_synthetic", lambda out, seed=0, **_: Path(out))
+    monkeypatch.setattr(writer, "generate_synthetic", lambda out, seed=0, **_: Path(out))
     assert ensure_synthetic(seed=4) == tmp_path / "cache" / "synthetic-v1-seed4"
 
 
