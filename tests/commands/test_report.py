@@ -22,6 +22,7 @@ from mtf_grasp_app.commands.report import (
     table_topj,
     write_report,
 )
+from mtf_grasp_app.settings import load_settings
 
 LOW = {"2": 0.0, "3": 0.0, "4": 0.0, "5": 0.0, "6": 0.0}
 
@@ -159,19 +160,59 @@ def test_bad_inputs_name_the_file(tmp_path):
         load_results(tmp_path)
 
 
-def test_partition_plot_from_the_runs_configs(tiny_synthetic, tmp_path):
-    from mtf_grasp_app.commands.partition import compute_partition
+def test_partition_plot_draws_the_robots_own_shares(tiny_synthetic, tmp_path):
     from mtf_grasp_app.commands.report import plot_partitions
+    from mtf_grasp_app.commands.report.plots import PAPER_SPLITS, _choose_partition_runs, _partition_panel
+    from mtf_grasp_app.federation.robot import load_robot_data
 
     root = tmp_path / "runs"
     extra = {"data-dir": str(tiny_synthetic)}
-    make_run(root, "q", "mtf-avg", "quantity", 0, 0.5, beta=0.5, robots=4, extra=extra)
+    make_run(root, "q-s1", "mtf-avg", "quantity", 1, 0.5, beta=0.8, robots=4, extra=extra)
+    make_run(root, "q-s0", "mtf-avg", "quantity", 0, 0.5, beta=0.8, robots=4, extra=extra)
     make_run(root, "a", "fedavg", "class", 0, 0.5, alpha=0.5, robots=4, extra=extra)
-    path = plot_partitions(load_results(root), tmp_path / "partitions.png")
+    runs = load_results(root)
+    path = plot_partitions(runs, tmp_path / "partitions.png")
     assert path is not None and path.read_bytes()[:4] == b"\x89PNG"
-    # the drawn counts are the robots' own: same loader, partitioner and seed
-    view = compute_partition("quantity", 4, beta=0.5, data_dir=tiny_synthetic, image_size=32)
-    assert sum(map(sum, view.counts())) == len(view.labels)
+    # one panel per partitioning, quantity skew first, at the lowest seed
+    chosen = _choose_partition_runs(runs, all_splits=False)
+    assert [r.name for r in chosen] == ["q-s0", "a"]
+    for run in chosen:
+        panel = _partition_panel(run)
+        # the drawn counts are the robots' own: a robot of this run loads and splits the same way
+        robots = [load_robot_data(run.settings, {"partition-id": i, "num-partitions": 4}) for i in range(4)]
+        assert panel.class_counts == [robot.class_counts for robot in robots]
+        assert sum(map(sum, panel.class_counts)) == len(robots[0].data.train)
+    assert _partition_panel(chosen[0]).title == "β=0.8"
+    # --all-partitions: the paper's nine splits, drawn on the lowest-seed run's dataset; the runs' own
+    # splits are among them
+    everything = _choose_partition_runs(runs, all_splits=True)
+    assert [r.setting for r in everything] == list(PAPER_SPLITS)
+    assert {r.settings.data for r in everything} == {runs[0].settings.data}
+
+
+def test_settings_come_from_run_settings(tmp_path):
+    from mtf_grasp_app.settings import RunSettings
+
+    root = tmp_path / "runs"
+    make_run(root, "j3", "mtf-avg", "quantity", 0, 0.5, beta=0.7, num_top=3)
+    folder = root / "sparse"
+    folder.mkdir()
+    # a config that names only what differs from the defaults (and a key no setting has)
+    (folder / "results.json").write_text(json.dumps({"config": {"strategy": "fedavg", "retired-key": 1},
+                                                     "status": "completed", "final": {"accuracy": 0.5}}))
+    runs = {r.name: r for r in load_results(root)}
+    defaults = RunSettings()
+    sparse = runs["sparse"]
+    assert sparse.settings == load_settings({"strategy": "fedavg"})
+    assert (sparse.num_top, sparse.lambdas, sparse.seed) == (defaults.num_top, (defaults.lambda_dds,
+                                                                                defaults.lambda_dqs), defaults.seed)
+    assert sparse.setting == (defaults.partitioning, defaults.beta) and sparse.is_default_topology
+    assert not runs["j3"].is_default_topology and runs["j3"].setting == ("quantity", 0.7)
+    bad = root / "bad"
+    bad.mkdir()
+    (bad / "results.json").write_text(json.dumps({"config": {"beta": 2.0}, "status": "completed"}))
+    with pytest.raises(ValueError, match="bad/results.json: run config 'beta'"):
+        load_results(root)
 
 
 def test_gains_are_paired_by_seed(tmp_path):

@@ -1,0 +1,127 @@
+"""``mtf-grasp report DIR``: the paper's tables, a CSV of every cell and plots, from run results.
+
+Reads every ``results.json`` under ``DIR`` (as written by ``mtf-grasp experiments``: one folder
+per cell; any folder of runs works) and writes into ``--out`` (default ``DIR/report``):
+
+* ``report.md`` — Table II (quantity skew beta x algorithm), Table III (accuracy of the
+  low-level robots' own local models at beta = 0.5 / 0.8), Table IV (IID and class non-IID
+  alpha), the top-j / lambda sweep; every entry is the final global accuracy (Table III: the
+  robot's last local model) in percent, ``mean ± std`` over seeds (sample standard deviation,
+  ddof = 1; a single seed shows its value and ``n=1``). The paper's figures sit beside them
+  where the project has them (:data:`~mtf_grasp_app.commands.report.tables.PAPER_NUMBERS`);
+  where not, the table says so;
+* ``cells.csv`` — one row per run;
+* ``accuracy-quantity.png``, ``accuracy-class.png``, ``accuracy-topj.png`` (accuracy per round,
+  mean over seeds, one line per algorithm), ``partitions.png`` (robot x class counts of every
+  partitioning found, stacked bars), ``bytes.png`` (bytes per round per algorithm).
+
+Only runs whose status is ``completed`` enter the tables and plots; the CSV lists them all.
+The figures are computed in :mod:`.tables` and drawn in :mod:`.plots`; this module is the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mtf_grasp_app.commands.report.plots import PAPER_SPLITS, plot_accuracy, plot_bytes, plot_partitions
+from mtf_grasp_app.commands.report.tables import (
+    GAIN_PAIRS,
+    PAPER_NUMBERS,
+    PAPER_SOURCE_NOTE,
+    RunResult,
+    completed,
+    format_mean_std,
+    load_results,
+    mean_std,
+    paired_gains,
+    rounds_mean,
+    run_summary,
+    table_class,
+    table_gains,
+    table_quantity,
+    table_robots,
+    table_topj,
+    write_csv,
+)
+
+__all__ = ["PAPER_NUMBERS", "PAPER_SOURCE_NOTE", "PAPER_SPLITS", "RunResult", "load_results", "mean_std",
+           "format_mean_std", "table_quantity", "table_robots", "table_class", "table_topj", "GAIN_PAIRS",
+           "rounds_mean", "paired_gains", "table_gains", "write_csv", "plot_accuracy", "plot_bytes",
+           "plot_partitions", "write_report", "configure_parser", "run"]
+
+
+def _write_figures(runs: list[RunResult], out: Path, partition_plot: bool, all_partitions: bool
+                   ) -> dict[str, Path | None]:
+    """The accuracy, j / lambda sweep, bytes and (optionally) partition figures of completed ``runs``."""
+    default = [r for r in runs if r.is_default_topology]
+    quantity = sorted({r.setting for r in default if r.setting[0] == "quantity"}, key=str)
+    classes = sorted({r.setting for r in default if r.setting[0] in ("iid", "class")},
+                     key=lambda s: (s[0] != "iid", -(s[1] or 0.0)))
+    figures = {
+        "accuracy-quantity": plot_accuracy(default, quantity, out / "accuracy-quantity.png",
+                                           "Quantity skew: global accuracy per round"),
+        "accuracy-class": plot_accuracy(default, classes, out / "accuracy-class.png",
+                                        "IID and class non-IID: global accuracy per round"),
+    }
+    swept = [r for r in runs if r.strategy == "mtf-avg" and not r.is_default_topology]
+    if swept:
+        swept_settings = {r.setting for r in swept}
+        topj_runs = [r for r in runs if r.strategy == "mtf-avg" and r.setting in swept_settings]
+        figures["accuracy-topj"] = plot_accuracy(
+            topj_runs, sorted(swept_settings, key=str), out / "accuracy-topj.png", "MTF-Grasp-Avg: j and λ sweep",
+            group_key=lambda r: f"j={r.num_top}, λ={r.lambdas[0]:g}/{r.lambdas[1]:g}")
+    figures["bytes"] = plot_bytes(runs, out / "bytes.png")
+    if partition_plot:
+        figures["partitions"] = plot_partitions(runs, out / "partitions.png", all_splits=all_partitions)
+    return figures
+
+
+def write_report(root: Path, out: Path, plots: bool = True, partition_plot: bool = True,
+                 all_partitions: bool = False) -> dict[str, Path]:
+    """Write ``report.md``, ``cells.csv`` and the plots for the runs under ``root`` into ``out``."""
+    runs = load_results(root)
+    out.mkdir(parents=True, exist_ok=True)
+    written = {"csv": write_csv(runs, out / "cells.csv")}
+    done = completed(runs)
+    figures = _write_figures(done, out, partition_plot, all_partitions) if plots and done else {}
+    sections = ["# MTF-Grasp experiments: report", "", f"Source: `{root}`", "", run_summary(runs), "",
+                "Entries: final grasp accuracy (%) of the global model on the held-out test set, mean ± sample "
+                "std over seeds (n = number of seeds); Table III: each robot's own last local model.", "",
+                "**Paper numbers.** " + PAPER_SOURCE_NOTE, ""]
+    for title, table in (("Table II — quantity skew β", table_quantity(runs)),
+                         ("Table III — low-level robots' local models", table_robots(runs)),
+                         ("Table IV — IID and class non-IID α", table_class(runs)),
+                         ("Top-level robots j and λ_DDS / λ_DQS (MTF-Grasp-Avg)", table_topj(runs)),
+                         ("Multi-tier minus vanilla, paired by seed (accuracy points)", table_gains(runs))):
+        if table:
+            sections += [f"## {title}", "", table, ""]
+    for name, figure in figures.items():
+        if figure is not None:
+            sections += [f"![{name}]({figure.name})", ""]
+            written[name] = figure
+    (out / "report.md").write_text("\n".join(sections))
+    written["report"] = out / "report.md"
+    return written
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    """``mtf-grasp report``."""
+    parser.add_argument("dir", type=Path, metavar="DIR", help="folder of runs (e.g. an experiments --out)")
+    parser.add_argument("--out", type=Path, default=None, help="where to write (default DIR/report)")
+    parser.add_argument("--no-plots", action="store_true", help="tables and CSV only")
+    parser.add_argument("--no-partition-plot", action="store_true",
+                        help="skip the partition bars (they load the dataset)")
+    parser.add_argument("--all-partitions", action="store_true",
+                        help="draw every split of the paper's grids, not only those of the runs found")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the report and print where."""
+    out = args.out or Path(args.dir) / "report"
+    written = write_report(Path(args.dir), Path(out), plots=not args.no_plots,
+                           partition_plot=not args.no_partition_plot, all_partitions=args.all_partitions)
+    print((written["report"]).read_text())
+    for name, path in written.items():
+        print(f"{name}: {path}")
+    return 0
