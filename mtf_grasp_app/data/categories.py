@@ -27,8 +27,6 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from flwr.common import log
-
 from mtf_grasp_app.data.samples import SampleFiles
 
 __all__ = [
@@ -47,6 +45,8 @@ __all__ = [
     "read_cornell_z_txt",
     "write_categories_csv",
 ]
+
+logger = logging.getLogger(__name__)
 
 PAPER_CLASSES: tuple[str, ...] = (
     "wearables",
@@ -242,10 +242,10 @@ def read_cornell_z_txt(path: Path) -> dict[str, ZTxtEntry]:
         if previous.description != entry.description:
             n_conflicting_descriptions += 1
     if n_conflicting_descriptions:
-        log(
-            logging.WARNING,
-            f"{path}: {n_conflicting_descriptions} line(s) describe their image differently from its"
-            " first line; the first description is used",
+        logger.warning(
+            "%s: %d line(s) describe their image differently from its first line; the first"
+            " description is used",
+            path, n_conflicting_descriptions,
         )
     return entries
 

@@ -20,12 +20,13 @@ import re
 from pathlib import Path
 
 import numpy as np
-from flwr.common import log
 
 from mtf_grasp_app.data.categories import object_ids_from_z_txt
 from mtf_grasp_app.data.samples import SampleFiles
 
 __all__ = ["read_cornell", "read_rectangles"]
+
+logger = logging.getLogger(__name__)
 
 _RGB_NAME = re.compile(r"^pcd(\d{4})r\.png$")
 _IGNORED_FOLDERS = {"backgrounds"}
@@ -112,6 +113,38 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"Cornell dataset folder not found: {root}")
+    rgb_paths = _find_rgb_images(root)
+    if z_txt is None and (root / "z.txt").is_file():
+        z_txt = root / "z.txt"
+    object_ids = object_ids_from_z_txt(z_txt) if z_txt is not None else {}
+
+    records: list[SampleFiles] = []
+    n_left_out = 0
+    for sample_id in sorted(rgb_paths):
+        record = _read_sample(sample_id, rgb_paths[sample_id], object_ids)
+        if record is None:
+            n_left_out += 1
+        else:
+            records.append(record)
+    if z_txt is not None:
+        missing = [r.sample_id for r in records if r.sample_id not in object_ids]
+        _warn_images_without_object(z_txt, missing)
+    if n_left_out:
+        logger.info("Cornell layout %s: %d sample(s), %d left out without positive rectangles",
+                    root, len(records), n_left_out)
+    else:
+        logger.info("Cornell layout %s: %d sample(s)", root, len(records))
+    return records
+
+
+def _find_rgb_images(root: Path) -> dict[str, Path]:
+    """``sample_id -> pcdXXXXr.png`` under ``root`` (any depth, ``backgrounds/`` left out).
+
+    Raises
+    ------
+    ValueError
+        An id appears twice, or there is no such image at all.
+    """
     rgb_paths: dict[str, Path] = {}
     for rgb_path in sorted(root.rglob("pcd*r.png")):
         if _IGNORED_FOLDERS.intersection(rgb_path.relative_to(root).parts[:-1]):
@@ -121,66 +154,68 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
             continue
         sample_id = f"pcd{match.group(1)}"
         if sample_id in rgb_paths:
-            raise ValueError(f"sample {sample_id} appears twice: {rgb_paths[sample_id]} and {rgb_path}")
+            raise ValueError(
+                f"sample {sample_id} appears twice: {rgb_paths[sample_id]} and {rgb_path}"
+            )
         rgb_paths[sample_id] = rgb_path
     if not rgb_paths:
         raise ValueError(f"no Cornell images (pcdXXXXr.png) found under {root}")
+    return rgb_paths
 
-    if z_txt is None and (root / "z.txt").is_file():
-        z_txt = root / "z.txt"
-    object_ids = object_ids_from_z_txt(z_txt) if z_txt is not None else {}
 
-    records: list[SampleFiles] = []
-    left_out: list[str] = []
-    without_object: list[str] = []
-    for sample_id in sorted(rgb_paths):
-        rgb_path = rgb_paths[sample_id]
-        folder = rgb_path.parent
-        cpos_path = folder / f"{sample_id}cpos.txt"
-        grasps, n_nan = read_rectangles(cpos_path)
-        if n_nan:
-            log(logging.WARNING, f"{cpos_path}: skipped {n_nan} rectangle(s) containing NaN")
-        if len(grasps) == 0:
-            log(
-                logging.WARNING,
-                f"{cpos_path}: no usable positive rectangle, sample {sample_id} left out",
-            )
-            left_out.append(sample_id)
-            continue
-        depth_path: Path | None = folder / f"{sample_id}d.tiff"
-        pointcloud_path: Path | None = None
-        if not depth_path.is_file():
-            depth_path = None
-            pointcloud_path = folder / f"{sample_id}.txt"
-            if not pointcloud_path.is_file():
-                raise FileNotFoundError(
-                    f"sample {sample_id}: no depth, neither {folder / (sample_id + 'd.tiff')}"
-                    f" nor {pointcloud_path} exists"
-                )
-        if z_txt is not None and sample_id not in object_ids:
-            without_object.append(sample_id)
-        records.append(
-            SampleFiles(
-                sample_id=sample_id,
-                rgb_path=rgb_path,
-                depth_path=depth_path,
-                grasps=grasps,
-                object_id=object_ids.get(sample_id, sample_id),
-                pointcloud_path=pointcloud_path,
-            )
-        )
-    if without_object:
-        log(
-            logging.WARNING,
-            f"{z_txt}: no entry for {len(without_object)} image(s) ({_first_few(without_object)});"
-            " each is treated as its own object",
-        )
-    log(
-        logging.INFO,
-        f"Cornell layout {root}: {len(records)} sample(s)"
-        + (f", {len(left_out)} left out without positive rectangles" if left_out else ""),
+def _read_sample(sample_id: str, rgb_path: Path, object_ids: dict[str, str]) -> SampleFiles | None:
+    """The record of one image, or None (with a warning) when it has no usable positive."""
+    grasps = _read_positives(rgb_path.parent / f"{sample_id}cpos.txt", sample_id)
+    if grasps is None:
+        return None
+    depth_path, pointcloud_path = _depth_source(rgb_path.parent, sample_id)
+    return SampleFiles(
+        sample_id=sample_id,
+        rgb_path=rgb_path,
+        depth_path=depth_path,
+        grasps=grasps,
+        object_id=object_ids.get(sample_id, sample_id),
+        pointcloud_path=pointcloud_path,
     )
-    return records
+
+
+def _read_positives(cpos_path: Path, sample_id: str) -> np.ndarray | None:
+    """The usable positive rectangles of ``cpos_path``, or None when there is none."""
+    grasps, n_nan = read_rectangles(cpos_path)
+    if n_nan:
+        logger.warning("%s: skipped %d rectangle(s) containing NaN", cpos_path, n_nan)
+    if len(grasps) == 0:
+        logger.warning("%s: no usable positive rectangle, sample %s left out", cpos_path, sample_id)
+        return None
+    return grasps
+
+
+def _depth_source(folder: Path, sample_id: str) -> tuple[Path | None, Path | None]:
+    """``(depth_path, pointcloud_path)``: the depth TIFF when there is one, else the point cloud.
+
+    Raises
+    ------
+    FileNotFoundError
+        Neither exists.
+    """
+    depth_path = folder / f"{sample_id}d.tiff"
+    if depth_path.is_file():
+        return depth_path, None
+    pointcloud_path = folder / f"{sample_id}.txt"
+    if not pointcloud_path.is_file():
+        raise FileNotFoundError(
+            f"sample {sample_id}: no depth, neither {depth_path} nor {pointcloud_path} exists"
+        )
+    return None, pointcloud_path
+
+
+def _warn_images_without_object(z_txt: Path, sample_ids: list[str]) -> None:
+    """Images that ``z.txt`` does not list keep their own id as object id: say so once."""
+    if sample_ids:
+        logger.warning(
+            "%s: no entry for %d image(s) (%s); each is treated as its own object",
+            z_txt, len(sample_ids), _first_few(sample_ids),
+        )
 
 
 def _first_few(ids: list[str], n: int = 5) -> str:

@@ -4,7 +4,7 @@ Readers (:mod:`mtf_grasp_app.data.cornell`, :mod:`mtf_grasp_app.data.jacquard`) 
 :func:`load_rgbd` reads them. Depth always comes back as float32 metres with every pixel valid:
 
 * depth TIFFs (Cornell's ``pcdXXXXd.tiff``, uncompressed; Jacquard's LZW-compressed
-  ``*_perfect_depth.tiff`` / ``*_stereo_depth.tiff``; the synthetic data's deflate TIFFs) are read
+  ``*_perfect_depth.tiff`` / ``*_stereo_depth.tiff``; the synthetic data's LZW TIFFs) are read
   with OpenCV (``cv2.IMREAD_UNCHANGED`` keeps the float32 samples);
 * Cornell point clouds (``pcdXXXX.txt``, PCD v0.7 ASCII) are turned into a depth image: each point's
   ``index`` gives its pixel (row = index // 640, col = index % 640) and its depth is the distance
@@ -20,7 +20,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from flwr.common import log
 
 from mtf_grasp_app.data.samples import SampleFiles
 
@@ -33,11 +32,32 @@ __all__ = [
     "read_rgb",
 ]
 
+logger = logging.getLogger(__name__)
+
 #: (rows, columns) of Cornell's images; point-cloud indices are laid out on this grid.
 CORNELL_IMAGE_SHAPE = (480, 640)
 
 # Navier-Stokes inpainting neighbourhood (pixels); holes are filled from their rim inwards.
 _INPAINT_RADIUS = 1
+
+
+def _imread(path: Path, flag: int, what: str) -> np.ndarray:
+    """``cv2.imread(path, flag)`` with errors that name ``what`` and the file.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``path`` does not exist.
+    ValueError
+        OpenCV cannot decode it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    image = cv2.imread(str(path), flag)
+    if image is None:
+        raise ValueError(f"cannot decode {what} {path}")
+    return image
 
 
 def read_rgb(path: Path) -> np.ndarray:
@@ -50,12 +70,7 @@ def read_rgb(path: Path) -> np.ndarray:
     ValueError
         OpenCV cannot decode it.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"RGB image not found: {path}")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"cannot decode RGB image {path}")
+    bgr = _imread(path, cv2.IMREAD_COLOR, "RGB image")
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
@@ -69,12 +84,8 @@ def read_depth_tiff(path: Path) -> np.ndarray:
     ValueError
         OpenCV cannot decode it, it is not single-channel, or no pixel holds a valid depth.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"depth image not found: {path}")
-    depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if depth is None:
-        raise ValueError(f"cannot decode depth image {path}")
+    # IMREAD_UNCHANGED keeps the float32 samples (the default flag would convert to 8-bit BGR).
+    depth = _imread(path, cv2.IMREAD_UNCHANGED, "depth image")
     if depth.ndim != 2:
         raise ValueError(f"depth image {path} has shape {depth.shape}, expected one channel (H, W)")
     return fill_missing_depth(depth.astype(np.float32, copy=False), source=path)
@@ -98,8 +109,25 @@ def depth_from_pointcloud(path: Path, shape: tuple[int, int] = CORNELL_IMAGE_SHA
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"point cloud not found: {path}")
-    text = path.read_text(encoding="ascii", errors="replace")
-    lines = text.splitlines()
+    lines = path.read_text(encoding="ascii", errors="replace").splitlines()
+    fields, data_start = _read_pcd_header(path, lines)
+    values = _read_pcd_points(path, lines, data_start, len(fields))
+    xyz = values[:, [fields.index("x"), fields.index("y"), fields.index("z")]]
+    index = values[:, fields.index("index")]
+    depth = _project_points(path, xyz, index, shape)
+    return fill_missing_depth(depth, source=path)
+
+
+def _read_pcd_header(path: Path, lines: list[str]) -> tuple[list[str], int]:
+    """The ``FIELDS`` of a PCD ASCII header and the 0-based index of its first data line.
+
+    A header without ``FIELDS`` is taken to have Cornell's ``x y z rgb index``.
+
+    Raises
+    ------
+    ValueError
+        No ``DATA ascii`` line, or ``FIELDS`` lacks one of ``x y z index``.
+    """
     fields: list[str] | None = None
     data_start: int | None = None
     for line_number, line in enumerate(lines, start=1):
@@ -112,7 +140,9 @@ def depth_from_pointcloud(path: Path, shape: tuple[int, int] = CORNELL_IMAGE_SHA
             fields = rest.split()
         elif key == "DATA":
             if rest.strip().lower() != "ascii":
-                raise ValueError(f"{path}:{line_number}: only 'DATA ascii' point clouds are supported")
+                raise ValueError(
+                    f"{path}:{line_number}: only 'DATA ascii' point clouds are supported"
+                )
             data_start = line_number  # 0-based index of the first data line
             break
     if data_start is None:
@@ -124,19 +154,39 @@ def depth_from_pointcloud(path: Path, shape: tuple[int, int] = CORNELL_IMAGE_SHA
         raise ValueError(
             f"{path}: FIELDS line lacks {', '.join(missing_fields)} (has {' '.join(fields)})"
         )
-    n_fields = len(fields)
+    return fields, data_start
 
+
+def _read_pcd_points(path: Path, lines: list[str], data_start: int, n_fields: int) -> np.ndarray:
+    """The data lines from ``data_start`` on as an ``(N, n_fields)`` float64 array.
+
+    Raises
+    ------
+    ValueError
+        A data line is not ``n_fields`` numbers (the message names its line number).
+    """
     data_lines = [ln for ln in lines[data_start:] if ln.strip()]
     try:
+        # One parse of the whole block, not line by line (up to 640x480 points); only
+        # on failure does the slow path below look for the line to report.
         values = np.array(" ".join(data_lines).split(), dtype=np.float64)
     except ValueError:
         values = None
     if values is None or values.size != n_fields * len(data_lines):
         _raise_first_bad_pcd_line(path, lines, data_start, n_fields)
-    values = values.reshape(len(data_lines), n_fields)
+    return values.reshape(len(data_lines), n_fields)
 
-    xyz = values[:, [fields.index("x"), fields.index("y"), fields.index("z")]]
-    index = values[:, fields.index("index")]
+
+def _project_points(
+    path: Path, xyz: np.ndarray, index: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """Depth image ``shape`` with each point's distance at its pixel ``index``; 0 where none.
+
+    Raises
+    ------
+    ValueError
+        An index is not an integer inside the image.
+    """
     rows, cols = shape
     bad = (index < 0) | (index >= rows * cols) | (index != np.floor(index))
     if bad.any():
@@ -147,7 +197,7 @@ def depth_from_pointcloud(path: Path, shape: tuple[int, int] = CORNELL_IMAGE_SHA
     depth = np.zeros(rows * cols, dtype=np.float32)
     distance = np.sqrt(np.sum(xyz * xyz, axis=1)) / 1000.0  # millimetres -> metres
     depth[index.astype(np.int64)] = distance.astype(np.float32)
-    return fill_missing_depth(depth.reshape(rows, cols), source=path)
+    return depth.reshape(rows, cols)
 
 
 def _raise_first_bad_pcd_line(path: Path, lines: list[str], data_start: int, n_fields: int) -> None:
@@ -191,8 +241,7 @@ def fill_missing_depth(depth: np.ndarray, source: Path | str = "<array>") -> np.
     padded_mask = cv2.copyMakeBorder(missing.astype(np.uint8), 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     filled = cv2.inpaint(padded, padded_mask, _INPAINT_RADIUS, cv2.INPAINT_NS)[1:-1, 1:-1]
     result = np.where(missing, filled * scale, depth).astype(np.float32)
-    n_missing = int(missing.sum())
-    log(logging.DEBUG, f"{source}: inpainted {n_missing} missing depth pixel(s)")
+    logger.debug("%s: inpainted %d missing depth pixel(s)", source, int(missing.sum()))
     if not np.isfinite(result).all():  # pragma: no cover - inpainting of finite data is finite
         raise ValueError(f"{source}: depth inpainting left non-finite pixels")
     return result

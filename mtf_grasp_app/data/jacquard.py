@@ -23,12 +23,13 @@ import re
 from pathlib import Path
 
 import numpy as np
-from flwr.common import log
 
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
 
 __all__ = ["jacquard_line_to_grasp", "read_jacquard", "read_jacquard_grasps"]
+
+logger = logging.getLogger(__name__)
 
 _GRASPS_NAME = re.compile(r"^(\d+)_(.+)_grasps\.txt$")
 _DEPTH_KINDS = ("perfect", "stereo")
@@ -113,41 +114,64 @@ def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleFiles]:
     left_out = 0
     n_grasp_files = 0
     for grasp_path in sorted(root.glob("*/*_grasps.txt")):
-        match = _GRASPS_NAME.match(grasp_path.name)
-        if match is None:
-            continue
-        view, object_id = match.group(1), match.group(2)
-        if object_id != grasp_path.parent.name:
-            log(logging.WARNING, f"{grasp_path}: object id differs from its folder name, file ignored")
+        ids = _view_ids(grasp_path)
+        if ids is None:
             continue
         n_grasp_files += 1
-        stem = grasp_path.parent / f"{view}_{object_id}"
-        rgb_path = Path(f"{stem}_RGB.png")
-        depth_path = Path(f"{stem}_{depth}_depth.tiff")
-        for needed in (rgb_path, depth_path):
-            if not needed.is_file():
-                raise FileNotFoundError(f"Jacquard view {view}_{object_id}: {needed} not found")
-        grasps = read_jacquard_grasps(grasp_path)
-        if len(grasps) == 0:
-            log(logging.WARNING, f"{grasp_path}: no grasp, view left out")
+        record = _read_view(grasp_path, *ids, depth)
+        if record is None:
             left_out += 1
-            continue
-        records.append(
-            SampleFiles(
-                sample_id=f"{view}_{object_id}",
-                rgb_path=rgb_path,
-                depth_path=depth_path,
-                grasps=grasps,
-                object_id=object_id,
-            )
-        )
+        else:
+            records.append(record)
     if n_grasp_files == 0:
         raise ValueError(f"no Jacquard grasp files (<root>/<id>/<k>_<id>_grasps.txt) under {root}")
     # Views of one object stay together, numbered views in numeric order ("2_" before "10_").
     records.sort(key=lambda record: (record.object_id, int(record.sample_id.split("_", 1)[0])))
-    log(
-        logging.INFO,
-        f"Jacquard {root}: {len(records)} view(s), {depth} depth"
-        + (f", {left_out} left out without grasps" if left_out else ""),
-    )
+    if left_out:
+        logger.info("Jacquard %s: %d view(s), %s depth, %d left out without grasps",
+                    root, len(records), depth, left_out)
+    else:
+        logger.info("Jacquard %s: %d view(s), %s depth", root, len(records), depth)
     return records
+
+
+def _view_ids(grasp_path: Path) -> tuple[str, str] | None:
+    """``(view, object id)`` from a ``<k>_<id>_grasps.txt`` name.
+
+    None when the name is no view's, or (with a warning) when its id is not its folder's.
+    """
+    match = _GRASPS_NAME.match(grasp_path.name)
+    if match is None:
+        return None
+    view, object_id = match.group(1), match.group(2)
+    if object_id != grasp_path.parent.name:
+        logger.warning("%s: object id differs from its folder name, file ignored", grasp_path)
+        return None
+    return view, object_id
+
+
+def _read_view(grasp_path: Path, view: str, object_id: str, depth: str) -> SampleFiles | None:
+    """The record of one view, or None (warned) when its grasp file holds no grasp.
+
+    Raises
+    ------
+    FileNotFoundError
+        The view's RGB or depth image is missing.
+    """
+    stem = grasp_path.parent / f"{view}_{object_id}"
+    rgb_path = Path(f"{stem}_RGB.png")
+    depth_path = Path(f"{stem}_{depth}_depth.tiff")
+    for needed in (rgb_path, depth_path):
+        if not needed.is_file():
+            raise FileNotFoundError(f"Jacquard view {view}_{object_id}: {needed} not found")
+    grasps = read_jacquard_grasps(grasp_path)
+    if len(grasps) == 0:
+        logger.warning("%s: no grasp, view left out", grasp_path)
+        return None
+    return SampleFiles(
+        sample_id=f"{view}_{object_id}",
+        rgb_path=rgb_path,
+        depth_path=depth_path,
+        grasps=grasps,
+        object_id=object_id,
+    )

@@ -1,6 +1,6 @@
 """Reference preprocessing: crop, resize and normalise RGB-D samples into model inputs, with a disk cache.
 
-Pipeline (GG-CNN / GR-ConvNet semantics, see ``grasp-data.md``):
+Pipeline (GG-CNN / GR-ConvNet semantics; ``docs/pipeline.md``, section "Preprocessing"):
 
 * **Cornell** (``crop_size`` an int): a ``crop_size`` square centred on the mean of all positive
   rectangle vertices is cut out (edge pixels are replicated where it leaves the image), then resized
@@ -24,7 +24,6 @@ fit in memory.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -39,7 +38,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from flwr.common import log
 
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.paths import cache_dir
@@ -57,6 +55,8 @@ __all__ = [
     "prepare",
     "records_fingerprint",
 ]
+
+logger = logging.getLogger(__name__)
 
 #: Bump whenever the preprocessing or the cache layout changes: old cache folders are then ignored.
 FORMAT_VERSION = 1
@@ -300,12 +300,6 @@ class PreparedArrays:
             cache_path=self.cache_path,
         )
 
-    def with_categories(self, categories: Sequence[str] | None) -> PreparedArrays:
-        """A copy (sharing the arrays) with ``categories`` attached."""
-        return dataclasses.replace(
-            self, categories=None if categories is None else [str(c) for c in categories]
-        )
-
 
 # --------------------------------------------------------------------------------------------------
 # Cache key
@@ -486,6 +480,21 @@ def prepare(
     FileNotFoundError
         An image named by a record is missing.
     """
+    _check_prepare_arguments(records, image_size, crop_size, categories)
+    image_size = int(image_size)
+    crop_size = None if crop_size is None else int(crop_size)
+    labels = None if categories is None else [str(c) for c in categories]
+    if not cache:
+        return _prepare_in_memory(records, image_size, crop_size, labels)
+    return _prepare_cached(records, image_size, crop_size, labels)
+
+
+def _check_prepare_arguments(
+    records: Sequence[SampleFiles],
+    image_size: int,
+    crop_size: int | None,
+    categories: Sequence[str] | None,
+) -> None:
     if len(records) == 0:
         raise ValueError("prepare() got no records")
     if image_size <= 0:
@@ -494,44 +503,60 @@ def prepare(
         raise ValueError(f"crop_size must be positive or None, got {crop_size}")
     if categories is not None and len(categories) != len(records):
         raise ValueError(f"{len(categories)} categories for {len(records)} records")
-    labels = None if categories is None else [str(c) for c in categories]
-    params: dict[str, object] = {
-        "image_size": int(image_size),
-        "crop_size": None if crop_size is None else int(crop_size),
+
+
+def _parameters(image_size: int, crop_size: int | None) -> dict[str, object]:
+    """Every preprocessing choice, by name: part of the cache key and of the cache's meta.json."""
+    return {
+        "image_size": image_size,
+        "crop_size": crop_size,
         "crop_centre": "rectangle-vertex-mean" if crop_size is not None else "whole-image",
         "depth": "minus-mean-clip-1",
         "rgb": "div255-minus-mean",
         "resize": "area-down-linear-up",
     }
 
-    started = time.perf_counter()
-    if not cache:
-        inputs = np.empty((len(records), 4, image_size, image_size), dtype=np.float32)
-        grasps, transforms = _fill(records, inputs, image_size, crop_size)
-        log(
-            logging.INFO,
-            f"Prepared {len(records)} samples at {image_size}px in memory "
-            f"({time.perf_counter() - started:.1f} s, cache off)",
-        )
-        return PreparedArrays(
-            inputs, grasps, [r.sample_id for r in records], [r.object_id for r in records],
-            labels, int(image_size), params["crop_size"], transforms,  # type: ignore[arg-type]
-        )
 
+def _prepare_in_memory(
+    records: Sequence[SampleFiles],
+    image_size: int,
+    crop_size: int | None,
+    labels: list[str] | None,
+) -> PreparedArrays:
+    started = time.perf_counter()
+    inputs = np.empty((len(records), 4, image_size, image_size), dtype=np.float32)
+    grasps, transforms = _fill(records, inputs, image_size, crop_size)
+    logger.info(
+        "Prepared %d samples at %dpx in memory (%.1f s, cache off)",
+        len(records), image_size, time.perf_counter() - started,
+    )
+    return PreparedArrays(
+        inputs, grasps, [r.sample_id for r in records], [r.object_id for r in records],
+        labels, image_size, crop_size, transforms,
+    )
+
+
+def _prepare_cached(
+    records: Sequence[SampleFiles],
+    image_size: int,
+    crop_size: int | None,
+    labels: list[str] | None,
+) -> PreparedArrays:
+    """Read the cache folder of these records and parameters, writing it first on a miss."""
+    started = time.perf_counter()
+    params = _parameters(image_size, crop_size)
     folder = cache_dir() / _CACHE_SUBDIR / _cache_key(records, params)
     if (folder / "meta.json").is_file():
         prepared = _read_cache(folder, labels)
-        log(
-            logging.INFO,
-            f"Loaded {len(prepared)} prepared samples from cache {folder} "
-            f"({time.perf_counter() - started:.2f} s, no image decoded)",
+        logger.info(
+            "Loaded %d prepared samples from cache %s (%.2f s, no image decoded)",
+            len(prepared), folder, time.perf_counter() - started,
         )
         return prepared
-    _write_cache(folder, records, int(image_size), params["crop_size"], params)  # type: ignore[arg-type]
+    _write_cache(folder, records, image_size, crop_size, params)
     prepared = _read_cache(folder, labels)
-    log(
-        logging.INFO,
-        f"Decoded and prepared {len(prepared)} samples at {image_size}px "
-        f"({time.perf_counter() - started:.1f} s), cached in {folder}",
+    logger.info(
+        "Decoded and prepared %d samples at %dpx (%.1f s), cached in %s",
+        len(prepared), image_size, time.perf_counter() - started, folder,
     )
     return prepared

@@ -1,7 +1,8 @@
 """What a dataset reader produces: one :class:`SampleFiles` per annotated image.
 
-Records are light (paths and rectangles); pixels are read only by :func:`load_images`, so a reader
-can index a whole dataset without holding its images in memory.
+Records are light (paths and rectangles); pixels are read only by
+:func:`~mtf_grasp_app.data.images.load_rgbd`, so a reader can index a whole dataset without holding
+its images in memory.
 """
 
 from __future__ import annotations

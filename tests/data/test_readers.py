@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -125,6 +127,16 @@ def test_nan_rectangle_skipped_with_warning(tmp_path: Path, caplog: pytest.LogCa
     assert records[0].grasps.shape == (2, 4, 2)
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert any("pcd0165cpos.txt" in m and "skipped 1 rectangle(s) containing NaN" in m for m in warnings)
+    # The reader's own stdlib logger, not Flower's: the data layer runs without Flower.
+    assert {r.name for r in caplog.records if r.levelno == logging.WARNING} == {"mtf_grasp_app.data.cornell"}
+
+
+def test_data_layer_imports_without_flower() -> None:
+    modules = ["cornell", "jacquard", "images", "categories", "preprocess", "splits", "synthetic"]
+    imports = "; ".join(f"import mtf_grasp_app.data.{name}" for name in modules)
+    code = f"import sys; {imports}; print(sorted(m for m in sys.modules if m.split('.')[0] == 'flwr'))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
 
 
 def test_sample_without_rectangles_left_out(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
