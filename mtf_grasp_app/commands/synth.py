@@ -33,5 +33,5 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.monotonic() - started
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"wrote {sum(counts)} images to {out} ({size / 1e6:.1f} MB, {elapsed:.1f} s)")
-    print(class_count_table([c for c, n in zip(PAPER_CLASSES, counts) for _ in range(n)]))
+    print(class_count_table([c for c, n in zip(PAPER_CLASSES, counts, strict=True) for _ in range(n)]))
     return 0

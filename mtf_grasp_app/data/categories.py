@@ -396,7 +396,7 @@ def count_classes(
 def class_count_table(categories: Mapping[str, str] | Iterable[str]) -> str:
     """A small text table: samples per class next to the paper's Cornell counts."""
     counts = count_classes(categories)
-    paper = dict(zip(PAPER_CLASSES, PAPER_CLASS_COUNTS))
+    paper = dict(zip(PAPER_CLASSES, PAPER_CLASS_COUNTS, strict=True))
     width = max(len("class"), *(len(name) for name in counts))
     lines = [f"{'class':<{width}}  {'here':>5}  {'paper':>5}"]
     for name, count in counts.items():

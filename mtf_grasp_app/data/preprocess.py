@@ -39,8 +39,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.paths import cache_dir
+from mtf_grasp_app.data.samples import SampleFiles
 
 __all__ = [
     "FORMAT_VERSION",

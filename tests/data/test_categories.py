@@ -31,7 +31,7 @@ def _record(sample_id: str) -> SampleFiles:
 def test_paper_classes() -> None:
     assert len(PAPER_CLASSES) == 7 and len(PAPER_CLASS_COUNTS) == 7
     assert sum(PAPER_CLASS_COUNTS) == 885
-    assert dict(zip(PAPER_CLASSES, PAPER_CLASS_COUNTS))["tools"] == 187
+    assert dict(zip(PAPER_CLASSES, PAPER_CLASS_COUNTS, strict=True))["tools"] == 187
 
 
 @pytest.mark.parametrize(
@@ -130,7 +130,10 @@ def test_categories_csv_round_trip(tmp_path: Path) -> None:
     ("content", "message"),
     [
         ("id,category\npcd0100,tools\n", r"cats\.csv:1: header must be 'sample_id,category'"),
-        ("sample_id,category\npcd0100,tools\npcd0100,eatery\n", r"cats\.csv:3: duplicate sample_id 'pcd0100' \(first on line 2\)"),
+        (
+            "sample_id,category\npcd0100,tools\npcd0100,eatery\n",
+            r"cats\.csv:3: duplicate sample_id 'pcd0100' \(first on line 2\)",
+        ),
         ("sample_id,category\npcd0100,\n", r"cats\.csv:2: empty category"),
         ("sample_id,category\n,tools\n", r"cats\.csv:2: empty sample_id"),
         ("sample_id,category\npcd0100,tools,x\n", r"cats\.csv:2: expected 2 fields"),

@@ -62,7 +62,9 @@ def test_model_and_image_pixels_are_inverse_maps():
     np.testing.assert_allclose(back, points, atol=1e-9)
     # pixel centres: the crop's first and last pixels map onto the model's first and last
     np.testing.assert_allclose(image_to_model([[-11.0, 40.0]], transform), [[(0.5 * 96 / 224) - 0.5] * 2])
-    np.testing.assert_allclose(image_to_model([[-11.0 + 223.0, 40.0 + 223.0]], transform), [[95.5 - 0.5 * 96 / 224] * 2])
+    np.testing.assert_allclose(
+        image_to_model([[-11.0 + 223.0, 40.0 + 223.0]], transform), [[95.5 - 0.5 * 96 / 224] * 2]
+    )
 
 
 def test_normalisation_centres_depth_and_rgb():
@@ -196,7 +198,7 @@ def test_real_cornell_and_jacquard_samples(cornell_dir: Path, jacquard_dir: Path
 
     cornell = prepare(read_cornell(cornell_dir)[:2], image_size=96, crop_size=224)
     assert cornell.inputs.shape == (2, 4, 96, 96)
-    for grasps, transform in zip(cornell.grasps, cornell.transforms):
+    for grasps, transform in zip(cornell.grasps, cornell.transforms, strict=True):
         assert transform[2] == 96 / 224
         np.testing.assert_allclose(grasps.reshape(-1, 2).mean(axis=0), [47.5, 47.5], atol=0.5 * 96 / 224 + 1e-4)
 

@@ -288,7 +288,8 @@ def _write_jacquard_view(root: Path, object_id: str, view: int, grasps: str) -> 
     stereo = np.full((6, 6), 1.5, np.float32)
     stereo[0, 0] = -1
     for kind, image in (("perfect", np.full((6, 6), 1.5, np.float32)), ("stereo", stereo)):
-        cv2.imwrite(f"{stem}_{kind}_depth.tiff", image, [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW])
+        lzw = [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_LZW]
+        cv2.imwrite(f"{stem}_{kind}_depth.tiff", image, lzw)
     Path(f"{stem}_grasps.txt").write_bytes(grasps.encode())
 
 

@@ -79,7 +79,7 @@ def test_categories_csv_and_z_txt_agree(small_dataset: Path) -> None:
     from_csv = read_categories_csv(small_dataset / "categories.csv", allowed_classes=PAPER_CLASSES)
     from_z = categories_from_z_txt(small_dataset / "z.txt")
     assert from_csv == from_z
-    assert Counter(from_csv.values()) == dict(zip(PAPER_CLASSES, SMALL))
+    assert Counter(from_csv.values()) == dict(zip(PAPER_CLASSES, SMALL, strict=True))
     records = read_cornell(small_dataset)
     assert assign_categories(records, from_csv) == [from_csv[r.sample_id] for r in records]
 

@@ -151,7 +151,7 @@ def plan_objects(seed: int, class_counts: Sequence[int]) -> list[tuple[str, int]
     rng = np.random.default_rng([seed, 1])
     objects = [
         (category, size)
-        for category, count in zip(PAPER_CLASSES, class_counts)
+        for category, count in zip(PAPER_CLASSES, class_counts, strict=True)
         for size in _views_per_object(int(count), rng)
     ]
     order = rng.permutation(len(objects))
