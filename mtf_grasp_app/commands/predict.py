@@ -1,16 +1,18 @@
 """``mtf-grasp predict``: the top grasp of a trained model on one RGB-D image, drawn and printed.
 
-Preprocessing is the training pipeline's (:func:`mtf_grasp_app.data.preprocess.preprocess_sample`)
-with the checkpoint's image size and crop size. The crop's centre cannot be the mean of the
-ground-truth rectangles as in training when there are none, so:
+The model file is any ``model.pt`` (:func:`mtf_grasp_app.grasp.checkpoint.load_model`): of
+``mtf-grasp train-central`` or of a federated run. Preprocessing is the training pipeline's
+(:func:`mtf_grasp_app.data.preprocess.preprocess_sample`) with the file's image size and crop
+size. The crop's centre cannot be the mean of the ground-truth rectangles as in training when
+there are none, so:
 
 * with ``--annotations`` (Cornell ``cpos.txt`` or Jacquard ``grasps.txt``, chosen by the file
   name: ``*grasps.txt`` is Jacquard, any other ``*.txt`` Cornell) the crop is centred on the mean
   of their vertices, exactly as in training;
 * without, it is centred on the image centre.
 
-A checkpoint trained on whole images (Jacquard, crop size None) resizes the whole image instead;
-``--crop-size`` overrides the checkpoint's value (0 = whole image).
+A model trained on whole images (Jacquard, crop size None) resizes the whole image instead;
+``--crop-size`` overrides the file's value (0 = whole image).
 
 The output PNG is the RGB crop (at its original resolution) with the ground-truth rectangles in
 green and the predicted grasp in red (its jaws thicker). The grasp is printed in original image
@@ -176,7 +178,8 @@ def draw_prediction(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``mtf-grasp predict``."""
-    parser.add_argument("--checkpoint", type=Path, required=True, help="model.pt written by train-central")
+    parser.add_argument("--checkpoint", type=Path, required=True,
+                        help="model.pt of train-central or of a federated run (or the folder holding it)")
     parser.add_argument("--rgb", type=Path, required=True, help="colour image (PNG)")
     parser.add_argument("--depth", type=Path, required=True, help="depth image (float32 TIFF, metres)")
     parser.add_argument("--out", type=Path, required=True, help="PNG to write")
@@ -186,10 +189,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``mtf-grasp predict``."""
-    from mtf_grasp_app.commands.train_central import load_checkpoint
     from mtf_grasp_app.data.images import read_depth_tiff, read_rgb
+    from mtf_grasp_app.grasp.checkpoint import load_model
 
-    model, meta = load_checkpoint(args.checkpoint)
+    model, meta = load_model(args.checkpoint)
     crop_size = meta["crop_size"] if args.crop_size is None else (args.crop_size or None)
     rgb = read_rgb(args.rgb)
     depth = read_depth_tiff(args.depth)

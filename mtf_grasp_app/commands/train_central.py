@@ -12,7 +12,7 @@ Two baselines are reported next to it, the floor any trained model must clear:
   median opening (and the jaw size rule of :mod:`mtf_grasp_app.grasp.decode`).
 
 Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size, dataset;
-:func:`save_checkpoint`) and ``history.json`` (per-epoch figures and the baselines).
+:func:`mtf_grasp_app.grasp.checkpoint.save_model`) and ``history.json`` (per-epoch figures and the baselines).
 """
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ from torch import nn
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DATASETS, DataSpec, DataSplits, load_data
 from mtf_grasp_app.data.splits import SPLITS
+from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model, save_model
 
 __all__ = [
-    "CHECKPOINT_FORMAT",
     "DEFAULTS",
     "LR_SCHEDULES",
     "epoch_learning_rate",
@@ -45,8 +45,6 @@ __all__ = [
     "save_checkpoint",
     "train_central",
 ]
-
-CHECKPOINT_FORMAT = 1
 
 #: Defaults of :func:`train_central` and the command (measured in docs/pipeline.md).
 DEFAULTS: dict[str, object] = {
@@ -80,64 +78,13 @@ def epoch_learning_rate(lr: float, schedule: str, epoch: int, epochs: int) -> fl
 def save_checkpoint(
     path: Path, model: nn.Module, model_name: str, image_size: int, crop_size: int | None, **extra: object
 ) -> Path:
-    """Write a checkpoint that :func:`load_checkpoint` (and ``mtf-grasp predict``) can rebuild.
-
-    ``crop_size`` None means the model was trained on whole images (Jacquard).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "model": model_name,
-        "image_size": int(image_size),
-        "crop_size": None if crop_size is None else int(crop_size),
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        **extra,
-    }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-    return path
+    """Write ``model``'s ``model.pt`` with :func:`mtf_grasp_app.grasp.checkpoint.save_model`."""
+    return save_model(path, model_name, model.state_dict(), image_size, crop_size, **extra)  # type: ignore[arg-type]
 
 
 def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict[str, object]]:
-    """Rebuild the model saved by :func:`save_checkpoint`, in eval mode.
-
-    Returns
-    -------
-    tuple
-        The model and the checkpoint's other fields (``model``, ``image_size``, ``crop_size``, ...).
-
-    Raises
-    ------
-    FileNotFoundError
-        ``path`` does not exist.
-    ValueError
-        The file is not a checkpoint of this project, or its weights do not fit the model.
-    """
-    from mtf_grasp_app.grasp.models import build_model
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises several types for a file that is not a checkpoint
-        raise ValueError(f"{path}: not a readable torch checkpoint ({error})") from error
-    needed = ("format", "model", "image_size", "crop_size", "state_dict")
-    missing = [k for k in needed if k not in payload] if isinstance(payload, dict) else list(needed)
-    if missing:
-        raise ValueError(f"{path}: not an mtf-grasp checkpoint (missing {', '.join(missing)})")
-    if payload["format"] != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: checkpoint format {payload['format']}, expected {CHECKPOINT_FORMAT}")
-    model = build_model(str(payload["model"]))
-    try:
-        model.load_state_dict(payload["state_dict"])
-    except RuntimeError as error:
-        raise ValueError(f"{path}: weights do not fit model {payload['model']!r}: {error}") from error
-    model.eval()
-    meta = {k: v for k, v in payload.items() if k != "state_dict"}
-    return model, meta
+    """Rebuild a ``model.pt`` with :func:`mtf_grasp_app.grasp.checkpoint.load_model`."""
+    return load_model(path)
 
 
 def fixed_grasp_accuracy(data: DataSplits) -> tuple[float, dict[str, float]]:
@@ -293,10 +240,9 @@ def train_central(
     }
     if out is not None:
         folder = Path(out)
-        checkpoint = save_checkpoint(
-            folder / "model.pt", net, model, image_size,
-            None if dataset == "jacquard" else crop_size,
-            dataset=dataset, epochs=epochs, test_accuracy=summary["final_accuracy"],
+        checkpoint = save_model(
+            folder / MODEL_FILE, model, net.state_dict(), image_size, data.train.crop_size,  # None: whole images
+            dataset=dataset, epochs=epochs, test_accuracy=float(summary["final_accuracy"]),  # type: ignore[arg-type]
         )
         history_path = folder / "history.json"
         summary["checkpoint"] = str(checkpoint)

@@ -8,9 +8,10 @@
   ``physical``}, ``updates``, ``failures``, ``groups``), ``final`` (``accuracy``, ``loss``,
   ``per-robot-accuracy``), ``model-bytes`` (|θ|) and ``model-parameters``;
 * ``checkpoint.pt`` — the global model after the last finished round with the strategy's state
-  (ranking) and the results so far; ``resume-from`` continues from it;
-* ``model.pt`` — the final global model (``state_dict``, ``model``, ``image-size``, ``crop-size``),
-  loadable by ``mtf-grasp predict``.
+  (ranking) and the results so far; ``resume-from`` continues from it. It holds only tensors and
+  plain values (the results as a JSON string), so it loads with ``weights_only=True``;
+* ``model.pt`` — the final global model in the one model-file format of
+  :mod:`mtf_grasp_app.grasp.checkpoint`, loadable by ``mtf-grasp predict``.
 
 No other state is needed to resume: every random draw of training derives from
 (``seed``, round, robot, phase) (see :func:`mtf_grasp_app.federation.robot.derive_seed`).
@@ -19,20 +20,22 @@ No other state is needed to resume: every random draw of training derives from
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import torch
 from flwr.app import ArrayRecord
 
+from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, atomic_write, load_torch_file, save_model, save_torch_file
 from mtf_grasp_app.settings import RunSettings
 
 __all__ = ["RunRecorder", "load_checkpoint", "run_directory"]
 
-CHECKPOINT_VERSION = 1
+#: Layout of checkpoint.pt: 2 keeps the results as a JSON string (1 pickled them as a dict).
+CHECKPOINT_VERSION = 2
+#: Versions :func:`load_checkpoint` reads; version 1 files load when their results are plain values.
+_READABLE_VERSIONS = (1, 2)
+CHECKPOINT_FILE = "checkpoint.pt"
 
 
 def run_directory(settings: RunSettings) -> Path:
@@ -52,16 +55,12 @@ def _skew(settings: RunSettings) -> str:
     return ""
 
 
-def _atomic_write(path: Path, write: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+def _input_crop_size(settings: RunSettings) -> int | None:
+    """The crop the model's inputs were cut with: None for Jacquard, whose whole images are resized.
+
+    The same rule as :func:`mtf_grasp_app.data.loading.load_grasp_data` applies to ``crop-size``.
+    """
+    return None if settings.dataset == "jacquard" else settings.crop_size
 
 
 class RunRecorder:
@@ -111,41 +110,57 @@ class RunRecorder:
     def save(self) -> None:
         """Write ``results.json`` atomically."""
         text = json.dumps(self.data, indent=2, sort_keys=False)
-        _atomic_write(self.results_path, lambda tmp: Path(tmp).write_text(text + "\n"))
+        atomic_write(self.results_path, lambda tmp: Path(tmp).write_text(text + "\n"))
 
     def save_checkpoint(self, server_round: int, arrays: ArrayRecord) -> Path:
         """Write ``checkpoint.pt``: the global model after ``server_round`` and the results so far."""
         payload = {
             "version": CHECKPOINT_VERSION,
-            "round": server_round,
+            "round": int(server_round),
             "state_dict": arrays.to_torch_state_dict(),
-            "results": self.data,
+            # a JSON string, not the dict: a weights-only load accepts it whatever values it holds
+            "results": json.dumps(self.data),
         }
-        path = self.run_dir / "checkpoint.pt"
-        _atomic_write(path, lambda tmp: torch.save(payload, tmp))
-        return path
+        return save_torch_file(self.run_dir / CHECKPOINT_FILE, payload)
 
     def save_model(self, arrays: ArrayRecord) -> Path:
         """Write the final global model, loadable by ``mtf-grasp predict``."""
-        payload = {
-            "state_dict": arrays.to_torch_state_dict(),
-            "model": self.settings.model,
-            "image_size": self.settings.image_size,
-            "crop_size": self.settings.crop_size,
-        }
-        path = self.run_dir / "model.pt"
-        _atomic_write(path, lambda tmp: torch.save(payload, tmp))
-        return path
+        settings = self.settings
+        return save_model(
+            self.run_dir / MODEL_FILE, settings.model, arrays.to_torch_state_dict(), settings.image_size,
+            _input_crop_size(settings), dataset=settings.dataset, strategy=settings.strategy,
+            rounds=settings.num_server_rounds, seed=settings.seed,
+        )
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a checkpoint written by :meth:`RunRecorder.save_checkpoint` (a file or its run folder)."""
+    """Read a checkpoint written by :meth:`RunRecorder.save_checkpoint` (a file or its run folder).
+
+    Returns
+    -------
+    dict
+        ``version``, ``round``, ``state_dict`` and ``results`` (the results dict).
+
+    Raises
+    ------
+    FileNotFoundError
+        No checkpoint there.
+    ValueError
+        A corrupt file, one holding anything but tensors and plain values, or one of another
+        layout; the message names the file.
+    """
     path = Path(path).expanduser()
     if path.is_dir():
-        path = path / "checkpoint.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"resume-from: no checkpoint at {path}")
-    payload = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION:
+        path = path / CHECKPOINT_FILE
+    payload = load_torch_file(path, "checkpoint")
+    if not isinstance(payload, dict) or payload.get("version") not in _READABLE_VERSIONS:
         raise ValueError(f"resume-from: {path} is not a checkpoint of this version of mtf-grasp")
-    return payload
+    results = payload.get("results")
+    if isinstance(results, str):
+        try:
+            results = json.loads(results)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"resume-from: {path}: its results are not valid JSON ({error})") from error
+    if not isinstance(results, dict) or "state_dict" not in payload or "round" not in payload:
+        raise ValueError(f"resume-from: {path} is not a checkpoint of this version of mtf-grasp")
+    return {**payload, "results": results}

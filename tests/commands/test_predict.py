@@ -11,12 +11,12 @@ import pytest
 import torch
 from torch import nn
 
-from mtf_grasp_app.commands.train_central import save_checkpoint
 from mtf_grasp_app.commands import main
+from mtf_grasp_app.commands.predict import draw_prediction, predict_image, read_annotations
 from mtf_grasp_app.data.preprocess import model_to_image
+from mtf_grasp_app.grasp.checkpoint import load_model, save_model
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.models import build_model
-from mtf_grasp_app.commands.predict import draw_prediction, predict_image, read_annotations
 from mtf_grasp_app.grasp.targets import render_targets
 
 
@@ -88,7 +88,7 @@ def test_read_annotations_picks_the_format_by_name(tmp_path: Path):
 @pytest.fixture()
 def untrained_checkpoint(tmp_path: Path) -> Path:
     torch.manual_seed(0)
-    return save_checkpoint(tmp_path / "model.pt", build_model("ggcnn"), "ggcnn", 96, 224)
+    return save_model(tmp_path / "model.pt", "ggcnn", build_model("ggcnn").state_dict(), 96, 224)
 
 
 def test_predict_on_a_real_cornell_sample(cornell_dir: Path, untrained_checkpoint: Path, tmp_path: Path, capsys):
@@ -109,7 +109,7 @@ def test_predict_on_a_real_cornell_sample(cornell_dir: Path, untrained_checkpoin
 
 def test_predict_on_a_real_jacquard_view_uses_the_whole_image(jacquard_dir: Path, tmp_path: Path, capsys):
     torch.manual_seed(0)
-    checkpoint = save_checkpoint(tmp_path / "j.pt", build_model("ggcnn"), "ggcnn", 96, None)
+    checkpoint = save_model(tmp_path / "j.pt", "ggcnn", build_model("ggcnn").state_dict(), 96, None)
     stem = jacquard_dir / "1a9fa4c269cfcc1b738e43095496b061" / "0_1a9fa4c269cfcc1b738e43095496b061"
     out = tmp_path / "j.png"
     code = main([
@@ -120,3 +120,57 @@ def test_predict_on_a_real_jacquard_view_uses_the_whole_image(jacquard_dir: Path
     image = cv2.imread(str(out))
     assert image is not None and image.shape == (1024, 1024, 3)
     assert "crop 1024x1024 px at (0, 0)" in capsys.readouterr().out
+
+
+def _predict_on_a_synthetic_view(checkpoint: Path, data_dir: Path, out: Path) -> None:
+    """Run ``mtf-grasp predict`` on the first view of a synthetic set (Cornell layout)."""
+    folder = data_dir / "01"
+    code = main([
+        "predict", "--checkpoint", str(checkpoint), "--rgb", str(folder / "pcd0100r.png"),
+        "--depth", str(folder / "pcd0100d.tiff"), "--annotations", str(folder / "pcd0100cpos.txt"),
+        "--out", str(out),
+    ])
+    assert code == 0
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape == (224, 224, 3)  # the crop the model was trained on
+
+
+def test_predict_loads_the_model_of_train_central(tiny_synthetic: Path, tmp_path: Path, capsys):
+    run = tmp_path / "central"
+    code = main([
+        "train-central", "--data-dir", str(tiny_synthetic), "--image-size", "32", "--crop-size", "224",
+        "--epochs", "1", "--batch-size", "8", "--threads", "1", "--out", str(run),
+    ])
+    assert code == 0
+    capsys.readouterr()
+    _predict_on_a_synthetic_view(run / "model.pt", tiny_synthetic, tmp_path / "central.png")
+    printed = capsys.readouterr().out
+    assert "crop 224x224 px" in printed and "model input 32 px, model ggcnn-lite" in printed
+    assert "against 4 annotated rectangles" in printed
+
+
+def test_predict_loads_the_model_of_a_federated_run(tiny_synthetic: Path, tmp_path: Path, capsys, monkeypatch):
+    # the real ServerApp and ClientApp in one process (see tests/federation/test_reliability.py)
+    import json
+
+    from mtf_grasp_app.federation.run import server_test_set
+    from mtf_grasp_app.grasp.training import evaluate
+    from mtf_grasp_app.settings import load_settings
+    from tests.federation.test_reliability import run_config, serve
+
+    monkeypatch.setenv("MTF_GRASP_THREADS", "1")
+    config = run_config(tiny_synthetic, tmp_path, "fed", **{"num-server-rounds": 1})
+    serve(config)
+    model_file = tmp_path / "fed" / "model.pt"
+    model, meta = load_model(model_file)
+    assert (meta["model"], meta["image_size"], meta["crop_size"]) == ("ggcnn-lite", 32, 224)
+    assert (meta["dataset"], meta["strategy"], meta["rounds"]) == ("synthetic", "mtf-avg", 1)
+    # it is the final global model: it scores what the run recorded on the server's test set
+    final = json.loads((tmp_path / "fed" / "results.json").read_text())["final"]
+    scored = evaluate(model, server_test_set(load_settings(config)))
+    assert scored.accuracy == final["accuracy"]
+    assert scored.loss == pytest.approx(final["loss"], rel=1e-5)
+    capsys.readouterr()
+    _predict_on_a_synthetic_view(model_file, tiny_synthetic, tmp_path / "fed.png")
+    printed = capsys.readouterr().out
+    assert "crop 224x224 px" in printed and "model input 32 px, model ggcnn-lite" in printed

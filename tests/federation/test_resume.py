@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from mtf_grasp_app.client_app import app as client_app
-from mtf_grasp_app.federation.results import load_checkpoint
+from mtf_grasp_app.federation.results import CHECKPOINT_VERSION, load_checkpoint
 from strategies import LocalGrid
 from tests.federation.test_reliability import final_model, node_configs, results, run_config, serve
 
@@ -100,3 +100,69 @@ def test_resume_of_a_finished_run_only_evaluates(tiny_synthetic, tmp_path):
     assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == [1]
     after = final_model(config)
     assert all(torch.equal(before[key], after[key]) for key in before)
+
+
+def test_checkpoint_holds_only_tensors_and_plain_values(tiny_synthetic, tmp_path):
+    config = run_config(tiny_synthetic, tmp_path, "plain", strategy="mtf-avg", **{"num-server-rounds": 1})
+    run(config, first_id=100)
+    path = tmp_path / "plain" / "checkpoint.pt"
+    raw = torch.load(path, map_location="cpu", weights_only=True)  # a bare safe load reads it
+    assert raw["version"] == CHECKPOINT_VERSION and isinstance(raw["results"], str)
+    assert load_checkpoint(path)["results"] == results(config) | {"status": "running", "final": None}
+
+
+class _WritesAMarker:
+    """Unpickling this runs ``open(marker, "w")``: what a tampered checkpoint would do."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_a_checkpoint_with_a_pickled_callable_is_refused_naming_the_file(tiny_synthetic, tmp_path):
+    marker = tmp_path / "was-run"
+    evil = tmp_path / "evil" / "checkpoint.pt"
+    evil.parent.mkdir()
+    torch.save({"version": CHECKPOINT_VERSION, "round": 1, "state_dict": {}, "results": _WritesAMarker(marker)},
+               evil)
+    with pytest.raises(ValueError, match=r"evil/checkpoint.pt: refused: it holds Python objects"):
+        load_checkpoint(evil.parent)
+    # the ServerApp stops on it before any robot is asked anything
+    config = {**run_config(tiny_synthetic, tmp_path, "evil"), "resume-from": str(evil)}
+    grid = LocalGrid(client_app, node_configs(), config)
+    with pytest.raises(ValueError, match="evil/checkpoint.pt"):
+        serve(config, grid)
+    assert not grid.delivered
+    assert not marker.exists()
+
+
+def test_corrupt_or_foreign_checkpoints_name_the_file(tmp_path):
+    truncated = tmp_path / "truncated.pt"
+    torch.save({"version": CHECKPOINT_VERSION, "round": 1, "state_dict": {"w": torch.zeros(100)}, "results": "{}"},
+               truncated)
+    truncated.write_bytes(truncated.read_bytes()[:200])
+    with pytest.raises(ValueError, match="truncated.pt: not a readable checkpoint"):
+        load_checkpoint(truncated)
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(ValueError, match="empty.pt: not a readable checkpoint"):
+        load_checkpoint(tmp_path / "empty.pt")
+    torch.save({"version": CHECKPOINT_VERSION, "round": 1, "state_dict": {}, "results": "{not json"},
+               tmp_path / "bad-json.pt")
+    with pytest.raises(ValueError, match="bad-json.pt: its results are not valid JSON"):
+        load_checkpoint(tmp_path / "bad-json.pt")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "model.pt")
+    with pytest.raises(ValueError, match="model.pt is not a checkpoint"):
+        load_checkpoint(tmp_path / "model.pt")
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        load_checkpoint(tmp_path / "nowhere")
+
+
+def test_a_version_1_checkpoint_of_plain_values_still_resumes(tmp_path):
+    # version 1 pickled the results dict itself; one of plain values passes the safe load
+    previous = {"rounds": [{"round": 1, "accuracy": 0.5}], "ranking": [], "initial": None}
+    torch.save({"version": 1, "round": 1, "state_dict": {"w": torch.ones(2)}, "results": previous},
+               tmp_path / "checkpoint.pt")
+    checkpoint = load_checkpoint(tmp_path)
+    assert checkpoint["results"] == previous and checkpoint["round"] == 1

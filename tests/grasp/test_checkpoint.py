@@ -1,0 +1,144 @@
+"""Tests of the one model-file format and the safe torch file I/O (mtf_grasp_app.grasp.checkpoint)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from mtf_grasp_app.grasp.checkpoint import (
+    MODEL_FORMAT,
+    atomic_write,
+    load_model,
+    load_torch_file,
+    save_model,
+    save_torch_file,
+)
+from mtf_grasp_app.grasp.models import build_model
+
+
+class _WritesAMarker:
+    """Unpickling this runs ``open(marker, "w")``: what a malicious model file would do."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def _ggcnn_file(path: Path, **metadata) -> tuple[Path, dict[str, torch.Tensor]]:
+    torch.manual_seed(0)
+    state = build_model("ggcnn").state_dict()
+    return save_model(path, "ggcnn", state, 96, 224, **metadata), state
+
+
+def test_a_saved_model_loads_back_with_its_weights_and_metadata(tmp_path: Path) -> None:
+    path, state = _ggcnn_file(tmp_path / "run" / "model.pt", dataset="cornell", epochs=3, test_accuracy=0.5)
+    model, meta = load_model(path)
+    assert not model.training
+    assert meta == {"format": MODEL_FORMAT, "model": "ggcnn", "image_size": 96, "crop_size": 224,
+                    "dataset": "cornell", "epochs": 3, "test_accuracy": 0.5}
+    loaded = model.state_dict()
+    assert list(loaded) == list(state)
+    assert all(torch.equal(loaded[key], state[key]) for key in state)
+    # a run folder names its model.pt
+    assert load_model(tmp_path / "run")[1] == meta
+    # the file is plain tensors and values: a bare weights-only load reads it
+    assert torch.load(path, weights_only=True)["format"] == MODEL_FORMAT
+
+
+def test_whole_image_models_store_no_crop(tmp_path: Path) -> None:
+    path = save_model(tmp_path / "j.pt", "ggcnn-lite", build_model("ggcnn-lite").state_dict(), 96, None)
+    assert load_model(path)[1]["crop_size"] is None
+
+
+def test_missing_corrupt_and_foreign_files_are_refused_naming_the_file(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_model(tmp_path / "missing.pt")
+    good, _ = _ggcnn_file(tmp_path / "good.pt")
+    content = good.read_bytes()
+    cases = {
+        "empty.pt": b"",
+        "truncated.pt": content[: len(content) // 2],
+        "text.pt": b"hello, not a model\n",
+    }
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(ValueError, match=rf"{name}: not a readable model file"):
+            load_model(tmp_path / name)
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match=r"other.pt: not an mtf-grasp checkpoint \(missing format, model"):
+        load_model(tmp_path / "other.pt")
+
+
+def test_an_old_federated_model_file_gets_its_own_message(tmp_path: Path) -> None:
+    # what RunRecorder.save_model wrote before the formats were unified
+    old = {"state_dict": build_model("ggcnn").state_dict(), "model": "ggcnn", "image_size": 96, "crop_size": 224}
+    torch.save(old, tmp_path / "model.pt")
+    with pytest.raises(ValueError, match=r"model.pt: .*missing format.*older mtf-grasp.*resume"):
+        load_model(tmp_path / "model.pt")
+
+
+def test_other_formats_unknown_models_and_mismatched_weights_are_refused(tmp_path: Path) -> None:
+    state = build_model("ggcnn").state_dict()
+    torch.save({"format": 99, "model": "ggcnn", "image_size": 96, "crop_size": None, "state_dict": state},
+               tmp_path / "future.pt")
+    with pytest.raises(ValueError, match="future.pt: model file format 99"):
+        load_model(tmp_path / "future.pt")
+    save_model(tmp_path / "unknown.pt", "resnet", state, 96, None)
+    with pytest.raises(ValueError, match="unknown.pt: unknown model 'resnet'"):
+        load_model(tmp_path / "unknown.pt")
+    save_model(tmp_path / "wrong.pt", "grconvnet", state, 96, None)
+    with pytest.raises(ValueError, match="wrong.pt: weights do not fit model 'grconvnet'"):
+        load_model(tmp_path / "wrong.pt")
+
+
+def test_a_file_with_a_pickled_callable_is_refused_and_the_callable_never_runs(tmp_path: Path) -> None:
+    marker = tmp_path / "was-run"
+    payload = {"format": MODEL_FORMAT, "model": "ggcnn", "image_size": 96, "crop_size": 224,
+               "state_dict": build_model("ggcnn").state_dict(), "note": _WritesAMarker(marker)}
+    torch.save(payload, tmp_path / "evil.pt")
+    with pytest.raises(ValueError, match=r"evil.pt: refused: it holds Python objects \(.*open\)"):
+        load_model(tmp_path / "evil.pt")
+    assert not marker.exists()
+    torch.save({"run": os.system}, tmp_path / "system.pt")
+    with pytest.raises(ValueError, match=r"system.pt: refused.*system"):
+        load_torch_file(tmp_path / "system.pt", "checkpoint")
+
+
+def test_metadata_must_be_plain_values_and_sizes_positive(tmp_path: Path) -> None:
+    state = build_model("ggcnn-lite").state_dict()
+    with pytest.raises(ValueError, match="str, int, float, bool or None"):
+        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 96, 224, history=[1, 2])
+    with pytest.raises(ValueError, match="may not set format"):
+        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 96, 224, format=2)
+    with pytest.raises(ValueError, match="image_size"):
+        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 0, 224)
+    with pytest.raises(ValueError, match="crop_size"):
+        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 96, 0)
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_an_interrupted_write_keeps_the_previous_file_and_leaves_no_temporary(tmp_path: Path) -> None:
+    path = save_torch_file(tmp_path / "f.pt", {"round": 1})
+
+    def fail(tmp: str) -> None:
+        Path(tmp).write_bytes(b"half a fi")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        atomic_write(path, fail)
+    assert load_torch_file(path, "file") == {"round": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["f.pt"]
+
+
+def test_the_module_imports_neither_torch_nor_flower() -> None:
+    code = ("import sys, mtf_grasp_app.grasp.checkpoint; "
+            "assert 'torch' not in sys.modules and 'flwr' not in sys.modules, sorted(sys.modules)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
