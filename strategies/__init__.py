@@ -6,16 +6,23 @@
 * :mod:`strategies.aggregation` — FedAvg and FedNova arithmetic on ArrayRecords;
 * :mod:`strategies.protocol` — the message types and keys a ClientApp answers;
 * :mod:`strategies.relay` — the top-level robot's group aggregation, for ClientApps;
+* :mod:`strategies.outcomes` — what happened in each round, as results files record it;
+* :mod:`strategies.errors` — the exceptions raised here;
 * :class:`ScreenedFedAvg`, :class:`ScreenedFedNova` — vanilla strategies with bounded, screened rounds;
 * :class:`LocalGrid`, :class:`MeteredGrid` — an in-process grid and a byte-metering wrapper.
+
+The modules import one another directly, never through this one, so any of them can be imported
+alone.
 """
 
+from .errors import NotEnoughUpdates
 from .fednova import FedNova
 from .local_grid import LocalGrid
 from .metering import MeteredGrid
-from .mtf_grasp import MTFGrasp, NotEnoughUpdates
+from .mtf_grasp import MTFGrasp
+from .outcomes import GroupOutcome, RoundOutcome
 from .ranking import Ranking, RobotReport, rank_robots
 from .screened import ScreenedFedAvg, ScreenedFedNova
 
-__all__ = ["FedNova", "LocalGrid", "MeteredGrid", "MTFGrasp", "NotEnoughUpdates", "Ranking", "RobotReport",
-           "ScreenedFedAvg", "ScreenedFedNova", "rank_robots"]
+__all__ = ["FedNova", "GroupOutcome", "LocalGrid", "MeteredGrid", "MTFGrasp", "NotEnoughUpdates", "Ranking",
+           "RobotReport", "RoundOutcome", "ScreenedFedAvg", "ScreenedFedNova", "rank_robots"]

@@ -29,135 +29,57 @@ its group train from the global model, aggregated on the server; one that fails 
 its group aggregated on the server from the members' updates. Rankings are kept for later rounds.
 A round with fewer than ``min_updates`` usable updates is retried ``max_round_retries`` times and
 then stops the run with :class:`NotEnoughUpdates`. Every wait is bounded.
+
+This module holds the strategy; the round engine that drives the messages of one round is in
+:mod:`strategies._rounds` and the per-round records are in :mod:`strategies.outcomes`.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import replace
+from enum import StrEnum
 from logging import INFO, WARNING
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.common import log
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import Result, Strategy
+from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords
 
+from ._rounds import RoundRun, train_message
 from .aggregation import AGGREGATIONS, aggregate_updates
-from .metering import array_bytes
+from .errors import NotEnoughUpdates
+from .nodes import evaluate_robots, query_robots, send_and_receive, wait_for_nodes
+from .outcomes import RoundOutcome
 from .protocol import (
-    AGGREGATION,
     ARRAYS_KEY,
     CONFIG_KEY,
-    EPOCHS,
     EVALUATE,
-    NORMALISER,
     NUM_EXAMPLES,
     SERVER_ROUND,
     TRAIN,
-    TRAIN_AGGREGATE,
-    TRAIN_GROUP,
     TRAIN_TOP,
-    member_key,
 )
 from .ranking import GROUPINGS, Ranking, RobotReport, natural_key, rank_robots
 from .replies import Update, error_reason, update_from_reply
-from .nodes import evaluate_robots, query_robots, send_and_receive, wait_for_nodes
 
-__all__ = ["MTFGrasp", "NotEnoughUpdates", "GroupOutcome", "RoundOutcome", "wait_for_nodes"]
-
-RELAYS = ("client", "server")
+__all__ = ["MTFGrasp", "Relay", "RELAYS"]
 
 
-class NotEnoughUpdates(RuntimeError):
-    """Raised when a round keeps ending with fewer usable updates than required."""
+class Relay(StrEnum):
+    """Where a group's models are aggregated."""
+
+    CLIENT = "client"  # on the top-level robot (its ClientApp implements the relay actions)
+    SERVER = "server"  # on the server (any ClientApp with plain train and query)
 
 
-@dataclass
-class GroupOutcome:
-    """What happened to one group in one round."""
+RELAYS = tuple(r.value for r in Relay)
 
-    top: str
-    members: list[str]
-    aggregated_by: str = "top-level robot"
-    updates: list[str] = field(default_factory=list)
-    failures: dict[str, str] = field(default_factory=dict)
-    num_examples: int = 0
-    normaliser: float = 0.0
-    skipped: bool = False
-
-    def to_dict(self) -> dict[str, object]:
-        """Plain dict for results files."""
-        return {
-            "top": self.top,
-            "members": self.members,
-            "aggregated-by": self.aggregated_by,
-            "updates": self.updates,
-            "failures": self.failures,
-            "num-examples": self.num_examples,
-            "normaliser": self.normaliser,
-            "skipped": self.skipped,
-        }
-
-
-@dataclass
-class RoundOutcome:
-    """Per-round bookkeeping: groups, failures and bytes."""
-
-    server_round: int
-    groups: list[GroupOutcome] = field(default_factory=list)
-    logical_bytes: int = 0
-    physical_bytes: int = 0
-    seconds: float = 0.0
-    train_metrics: MetricRecord | None = None
-    attempts: int = 1
-    failed_attempts: list[dict[str, object]] = field(default_factory=list)  # earlier tries of this round
-
-    @property
-    def num_updates(self) -> int:
-        """Usable robot updates over all groups."""
-        return sum(len(g.updates) for g in self.groups)
-
-    def to_dict(self) -> dict[str, object]:
-        """Plain dict for results files."""
-        return {
-            "round": self.server_round,
-            "seconds": self.seconds,
-            "attempts": self.attempts,
-            "failed-attempts": self.failed_attempts,
-            "bytes": {"logical": self.logical_bytes, "physical": self.physical_bytes},
-            "groups": [g.to_dict() for g in self.groups],
-            "failures": {k: v for g in self.groups for k, v in g.failures.items()},
-        }
-
-
-@dataclass
-class _Group:
-    """Mutable state of one group during a round."""
-
-    top: int
-    members: list[int]
-    outcome: GroupOutcome
-    seed: ArrayRecord | None = None
-    seed_normaliser: float = 0.0  # a_top (plus tau_eff of finished inner rounds)
-    relay_alive: bool = True  # the top-level robot still serves as sub-server
-    own_update: Update | None = None  # relay="server": the top-level robot's e_r update
-    own_done: bool = False
-    member_updates: dict[int, Update] = field(default_factory=dict)
-    member_pending: set[int] = field(default_factory=set)
-    inner_round: int = 1
-    awaiting_aggregate: bool = False
-    result: Update | None = None
-    done: bool = False
-
-
-@dataclass(frozen=True)
-class _Sent:
-    kind: str  # "top", "member", "own", "aggregate"
-    node_id: int
-    group: int
-    deadline: float
-    logical: bool  # whether the reply travels over one of the paper's tier links
+EvaluateFn = Callable[[int, ArrayRecord], MetricRecord | None]
+RoundEndFn = Callable[[int, ArrayRecord, RoundOutcome, MetricRecord | None], None]
+MetricsAggregation = Callable[[list[RecordDict], str], MetricRecord]
 
 
 class MTFGrasp(Strategy):
@@ -202,10 +124,15 @@ class MTFGrasp(Strategy):
         ``evaluate_fn`` given to :meth:`start`).
     ranking : Ranking, optional
         A ranking from an earlier run (resume); node ids are re-mapped by key.
+    evaluate_metrics_aggr_fn : callable, optional
+        ``(list[RecordDict], weighting key) -> MetricRecord`` for the robots' evaluation replies,
+        as in Flower's FedAvg; defaults to Flower's ``aggregate_metricrecords`` (the mean
+        weighted by ``num-examples``).
     """
 
     def __init__(
         self,
+        *,
         num_top: int = 2,
         lambda_dds: float = 0.5,
         lambda_dqs: float = 0.5,
@@ -224,6 +151,7 @@ class MTFGrasp(Strategy):
         key_attribute: str = "partition-id",
         fraction_evaluate: float = 0.0,
         ranking: Ranking | None = None,
+        evaluate_metrics_aggr_fn: MetricsAggregation | None = None,
     ) -> None:
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
@@ -243,7 +171,7 @@ class MTFGrasp(Strategy):
         self.top_epochs = top_epochs
         self.low_epochs = low_epochs
         self.aggregation = aggregation
-        self.relay = relay
+        self.relay = Relay(relay)
         self.grouping = grouping
         self.group_attribute = group_attribute
         self.num_inner_rounds = num_inner_rounds
@@ -255,6 +183,7 @@ class MTFGrasp(Strategy):
         self.key_attribute = key_attribute
         self.fraction_evaluate = fraction_evaluate
         self.ranking = ranking
+        self.evaluate_metrics_aggr_fn = evaluate_metrics_aggr_fn or aggregate_metricrecords
         self.history: list[RoundOutcome] = []
         self._current_arrays: ArrayRecord | None = None
         self._ranked = False  # whether this run's robots were ranked (or a restored ranking re-mapped)
@@ -267,7 +196,7 @@ class MTFGrasp(Strategy):
         log(INFO, "\t├──> Importance: %.2f·DDS + %.2f·DQS, grouping '%s'",
             self.lambda_dds, self.lambda_dqs, self.grouping)
         log(INFO, "\t└──> Aggregation: %s at both tiers, groups aggregated on the %s",
-            self.aggregation, "top-level robot" if self.relay == "client" else "server")
+            self.aggregation, "top-level robot" if self.relay == Relay.CLIENT else "server")
 
     # ------------------------------------------------------------------ ranking
     def rank(self, grid: Grid, timeout: float, config: ConfigRecord | None = None) -> Ranking:
@@ -307,18 +236,6 @@ class MTFGrasp(Strategy):
                 row["dqs"], row["importance"], row["tier"], key_of[int(row["group"])])
 
     # ------------------------------------------------------------------ training
-    def _train_message(self, node_id: int, arrays: ArrayRecord | None, config: ConfigRecord,
-                       server_round: int, epochs: int, message_type: str) -> Message:
-        cfg = ConfigRecord(dict(config))
-        cfg[SERVER_ROUND] = server_round
-        cfg[EPOCHS] = epochs
-        cfg[AGGREGATION] = self.aggregation
-        content = RecordDict({CONFIG_KEY: cfg})
-        if arrays is not None:
-            content[ARRAYS_KEY] = arrays
-        return Message(content, dst_node_id=node_id, message_type=message_type,
-                       group_id=str(server_round))
-
     def configure_train(
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
     ) -> Iterable[Message]:
@@ -326,59 +243,12 @@ class MTFGrasp(Strategy):
         if self.ranking is None:
             raise RuntimeError("configure_train needs a ranking: call rank() first")
         self._current_arrays = arrays
-        message_type = TRAIN_TOP if self.relay == "client" else TRAIN
+        message_type = TRAIN_TOP if self.relay == Relay.CLIENT else TRAIN
         return [
-            self._train_message(r.node_id, arrays, config, server_round, self.top_epochs, message_type)
+            train_message(r.node_id, arrays, config, server_round, self.top_epochs, message_type,
+                          self.aggregation)
             for r in self.ranking.top_level
         ]
-
-    def configure_group(
-        self, server_round: int, group: _Group, config: ConfigRecord
-    ) -> list[tuple[Message, str]]:
-        """The second wave for one group: the seed to its members, ``continue`` to its top robot."""
-        assert group.seed is not None
-        messages = [
-            (self._train_message(m, group.seed, config, server_round, self.low_epochs, TRAIN), "member")
-            for m in group.members
-        ]
-        if group.relay_alive:
-            if self.relay == "client":
-                own = self._train_message(group.top, None, config, server_round, self.low_epochs, TRAIN_GROUP)
-            else:
-                own = self._train_message(group.top, group.seed, config, server_round, self.low_epochs, TRAIN)
-            messages.append((own, "own"))
-        return messages
-
-    def configure_aggregate(self, server_round: int, group: _Group, config: ConfigRecord) -> Message:
-        """The relay's last wave: the members' updates to the top-level robot."""
-        cfg = ConfigRecord(dict(config))
-        cfg[SERVER_ROUND] = server_round
-        cfg[AGGREGATION] = self.aggregation
-        content = RecordDict({CONFIG_KEY: cfg})
-        for index, update in enumerate(_member_updates(group)):
-            content[member_key(index)] = update.arrays
-            metrics = MetricRecord({NUM_EXAMPLES: update.num_examples, NORMALISER: update.normaliser})
-            content[member_key(index) + "-metrics"] = metrics
-        return Message(content, dst_node_id=group.top, message_type=TRAIN_AGGREGATE,
-                       group_id=str(server_round))
-
-    def aggregate_group(self, group: _Group) -> Update | None:
-        """Aggregate a group on the server (relay="server", or when its top-level robot failed)."""
-        assert group.seed is not None
-        updates = _member_updates(group)
-        if group.own_update is not None:
-            updates.insert(0, group.own_update)
-        if not updates or sum(u.num_examples for u in updates) == 0:
-            return None
-        arrays, tau_eff = aggregate_updates(
-            group.seed,
-            [u.arrays for u in updates],
-            [u.num_examples for u in updates],
-            [u.normaliser for u in updates],
-            self.aggregation,
-        )
-        return Update(group.top, arrays, sum(u.num_examples for u in updates),
-                      group.seed_normaliser + tau_eff, MetricRecord())
 
     def aggregate_groups(
         self, server_round: int, results: Sequence[Update]
@@ -415,15 +285,11 @@ class MTFGrasp(Strategy):
         self, grid: Grid, server_round: int, arrays: ArrayRecord, config: ConfigRecord, timeout: float
     ) -> tuple[ArrayRecord | None, RoundOutcome]:
         """Run one global round of both tiers, pipelined per group; return the new global model."""
-        run = _RoundRun(self, grid, server_round, arrays, config, self.phase_timeout or timeout)
+        run = RoundRun(self, grid, server_round, arrays, config, self.phase_timeout or timeout)
         results = run.run()
         new_arrays, run.outcome.train_metrics = self.aggregate_groups(server_round, results)
         run.outcome.seconds = time.monotonic() - run.started
         return new_arrays, run.outcome
-
-    def _key(self, node_id: int) -> str:
-        assert self.ranking is not None
-        return self.ranking.robot(node_id).key
 
     # ------------------------------------------------------------------ evaluation
     def configure_evaluate(
@@ -443,24 +309,24 @@ class MTFGrasp(Strategy):
         ]
 
     def aggregate_evaluate(self, server_round: int, replies: Iterable[Message]) -> MetricRecord | None:
-        """Weighted mean (by ``num-examples``) of the robots' evaluation metrics."""
-        records = []
+        """The robots' evaluation metrics by ``evaluate_metrics_aggr_fn`` (weighted by ``num-examples``).
+
+        Error replies and replies without a ``num-examples`` metric are logged and left out.
+        """
+        usable = []
         for reply in replies:
             if reply.has_error():
                 log(WARNING, "Evaluation failed on node %d: %s", reply.metadata.src_node_id, error_reason(reply))
                 continue
             metrics = next(iter(reply.content.metric_records.values()), None)
-            if metrics is not None and NUM_EXAMPLES in metrics:
-                records.append(metrics)
-        total = sum(float(m[NUM_EXAMPLES]) for m in records)
-        if not records or total == 0:
+            if metrics is None or NUM_EXAMPLES not in metrics:
+                log(WARNING, "Evaluation reply of node %d has no %r metric", reply.metadata.src_node_id,
+                    NUM_EXAMPLES)
+                continue
+            usable.append(reply.content)
+        if sum(float(next(iter(c.metric_records.values()))[NUM_EXAMPLES]) for c in usable) == 0:
             return None
-        out = MetricRecord()
-        for k in records[0]:
-            if k != NUM_EXAMPLES and all(isinstance(m.get(k), int | float) for m in records):
-                out[k] = sum(float(m[k]) * float(m[NUM_EXAMPLES]) for m in records) / total
-        out[NUM_EXAMPLES] = int(total)
-        return out
+        return self.evaluate_metrics_aggr_fn(usable, NUM_EXAMPLES)
 
     def evaluate_robots(
         self, grid: Grid, timeout: float, config: ConfigRecord | None = None,
@@ -480,10 +346,10 @@ class MTFGrasp(Strategy):
         timeout: float = 3600,
         train_config: ConfigRecord | None = None,
         evaluate_config: ConfigRecord | None = None,
-        evaluate_fn: Callable[[int, ArrayRecord], MetricRecord | None] | None = None,
+        evaluate_fn: EvaluateFn | None = None,
         *,
         first_round: int = 1,
-        on_round_end: Callable[[int, ArrayRecord, RoundOutcome, MetricRecord | None], None] | None = None,
+        on_round_end: RoundEndFn | None = None,
     ) -> Result:
         """Rank the robots (unless :meth:`rank` already ran), then run rounds ``first_round ..
         num_rounds`` of both tiers.
@@ -500,236 +366,64 @@ class MTFGrasp(Strategy):
         if not self._ranked:
             self.rank(grid, timeout)
         if evaluate_fn and first_round == 1:
-            res = evaluate_fn(0, initial_arrays)
-            log(INFO, "Initial global evaluation results: %s", res)
-            if res is not None:
-                result.evaluate_metrics_serverapp[0] = res
+            self._initial_evaluation(initial_arrays, evaluate_fn, result)
         arrays = initial_arrays
         for server_round in range(first_round, num_rounds + 1):
             log(INFO, "")
             log(INFO, "[ROUND %s/%s]", server_round, num_rounds)
-            failed_attempts: list[dict[str, object]] = []
-            for attempt in range(1, self.max_round_retries + 2):
-                new_arrays, outcome = self.run_round(grid, server_round, arrays, train_config, timeout)
-                outcome.attempts, outcome.failed_attempts = attempt, failed_attempts
-                if new_arrays is not None and outcome.num_updates >= self.min_updates:
-                    break
-                log(WARNING, "Round %d attempt %d: %d usable updates (minimum %d)", server_round,
-                    attempt, outcome.num_updates, self.min_updates)
-                failed_attempts = [*failed_attempts, {"updates": outcome.num_updates,
-                                                      "failures": outcome.to_dict()["failures"]}]
-            else:
-                raise NotEnoughUpdates(
-                    f"round {server_round}: fewer than min-updates={self.min_updates} usable updates "
-                    f"after {self.max_round_retries + 1} attempts; failures: {outcome.to_dict()['failures']}"
-                )
-            assert new_arrays is not None
-            arrays = result.arrays = new_arrays
+            arrays, outcome = self._train_round(grid, server_round, arrays, train_config, timeout)
+            result.arrays = arrays
             if outcome.train_metrics is not None:
                 result.train_metrics_clientapp[server_round] = outcome.train_metrics
             self.history.append(outcome)
-            evaluate_replies = send_and_receive(
-                grid, list(self.configure_evaluate(server_round, arrays, evaluate_config, grid)),
-                timeout, self.poll_interval)
-            federated = self.aggregate_evaluate(server_round, evaluate_replies)
-            if federated is not None:
-                result.evaluate_metrics_clientapp[server_round] = federated
-            central = None
-            if evaluate_fn:
-                central = evaluate_fn(server_round, arrays)
-                if central is not None:
-                    result.evaluate_metrics_serverapp[server_round] = central
-            log(INFO, "Round %d: %d updates, %.1fs, logical %.2f MB, physical %.2f MB", server_round,
-                outcome.num_updates, outcome.seconds, outcome.logical_bytes / 2**20,
-                outcome.physical_bytes / 2**20)
+            federated, central = self._evaluate_round(grid, server_round, arrays, evaluate_config, timeout,
+                                                      evaluate_fn, result)
+            self._log_round(outcome)
             if on_round_end is not None:
                 on_round_end(server_round, arrays, outcome, central or federated)
         return result
 
+    def _initial_evaluation(self, arrays: ArrayRecord, evaluate_fn: EvaluateFn, result: Result) -> None:
+        """Evaluate the initial model on the server (round 0)."""
+        metrics = evaluate_fn(0, arrays)
+        log(INFO, "Initial global evaluation results: %s", metrics)
+        if metrics is not None:
+            result.evaluate_metrics_serverapp[0] = metrics
 
-class _RoundRun:
-    """One round's message flow: push a wave as soon as what it needs has arrived.
+    def _train_round(self, grid: Grid, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
+                     timeout: float) -> tuple[ArrayRecord, RoundOutcome]:
+        """Run a round, retrying it up to ``max_round_retries`` times while it falls short."""
+        failed_attempts: list[dict[str, object]] = []
+        for attempt in range(1, self.max_round_retries + 2):
+            new_arrays, outcome = self.run_round(grid, server_round, arrays, config, timeout)
+            outcome.attempts, outcome.failed_attempts = attempt, failed_attempts
+            if new_arrays is not None and outcome.num_updates >= self.min_updates:
+                return new_arrays, outcome
+            log(WARNING, "Round %d attempt %d: %d usable updates (minimum %d)", server_round,
+                attempt, outcome.num_updates, self.min_updates)
+            failed_attempts = [*failed_attempts, {"updates": outcome.num_updates, "failures": outcome.failures}]
+        raise NotEnoughUpdates(
+            f"round {server_round}: fewer than min-updates={self.min_updates} usable updates "
+            f"after {self.max_round_retries + 1} attempts; failures: {outcome.failures}"
+        )
 
-    Every sent message has a deadline; a reply past it counts as a failure and is ignored.
-    """
+    def _evaluate_round(self, grid: Grid, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
+                        timeout: float, evaluate_fn: EvaluateFn | None,
+                        result: Result) -> tuple[MetricRecord | None, MetricRecord | None]:
+        """Federated evaluation on the robots, then the server's ``evaluate_fn``; both kept in ``result``."""
+        replies = send_and_receive(grid, list(self.configure_evaluate(server_round, arrays, config, grid)),
+                                   timeout, self.poll_interval)
+        federated = self.aggregate_evaluate(server_round, replies)
+        if federated is not None:
+            result.evaluate_metrics_clientapp[server_round] = federated
+        central = evaluate_fn(server_round, arrays) if evaluate_fn else None
+        if central is not None:
+            result.evaluate_metrics_serverapp[server_round] = central
+        return federated, central
 
-    def __init__(self, strategy: MTFGrasp, grid: Grid, server_round: int, arrays: ArrayRecord,
-                 config: ConfigRecord, phase_timeout: float) -> None:
-        assert strategy.ranking is not None
-        self.strategy, self.grid, self.server_round = strategy, grid, server_round
-        self.global_arrays, self.config, self.phase_timeout = arrays, config, phase_timeout
-        self.key = {r.node_id: r.key for r in strategy.ranking.robots}
-        self.outcome = RoundOutcome(server_round)
-        self.started = time.monotonic()
-        self.pending: dict[str, _Sent] = {}
-        by_server = strategy.relay == "server"
-        # Members in key order (not the order robots answered the query): aggregates then sum in
-        # the same order in every run, resumed runs included.
-        members = {t.node_id: sorted(strategy.ranking.members(t.node_id), key=lambda r: natural_key(r.key))
-                   for t in strategy.ranking.top_level}
-        self.groups = {
-            t.node_id: _Group(
-                top=t.node_id,
-                members=[m.node_id for m in members[t.node_id]],
-                outcome=GroupOutcome(
-                    top=t.key,
-                    members=[m.key for m in members[t.node_id]],
-                    aggregated_by="server" if by_server else "top-level robot",
-                ),
-            )
-            for t in strategy.ranking.top_level
-        }
-
-    def run(self) -> list[Update]:
-        """Drive the round to its end; return the group models."""
-        strategy = self.strategy
-        for message in strategy.configure_train(self.server_round, self.global_arrays, self.config, self.grid):
-            self.push([(message, "top")], message.metadata.dst_node_id, logical=True)
-        while self.pending:
-            replies = list(self.grid.pull_messages(list(self.pending)))
-            by_id = {r.metadata.reply_to_message_id: r for r in replies}
-            now = time.monotonic()
-            expired = [i for i, s in self.pending.items() if i not in by_id and s.deadline <= now]
-            for msg_id in expired:
-                self.handle(self.pending.pop(msg_id), None, f"no reply within {self.phase_timeout:.0f}s")
-            for msg_id, reply in by_id.items():
-                sent = self.pending.pop(msg_id, None)
-                if sent is None:
-                    continue
-                size = array_bytes(reply.content) if reply.has_content() else 0
-                self.outcome.physical_bytes += size
-                if sent.logical:
-                    self.outcome.logical_bytes += size
-                self.handle(sent, reply, None)
-            if self.pending and not replies:
-                time.sleep(strategy.poll_interval)
-        for g in self.groups.values():
-            g.outcome.updates = sorted(set(g.outcome.updates), key=natural_key)
-        self.outcome.groups = [g.outcome for g in self.groups.values()]
-        return [g.result for g in self.groups.values() if g.result is not None]
-
-    def push(self, items: list[tuple[Message, str]], group: int, logical: bool) -> None:
-        """Send messages of one kind; count their bytes; remember what each reply will answer."""
-        if not items:
-            return
-        for message, _ in items:
-            size = array_bytes(message.content)
-            self.outcome.physical_bytes += size
-            if logical:
-                self.outcome.logical_bytes += size
-        ids = list(self.grid.push_messages([m for m, _ in items]))
-        deadline = time.monotonic() + self.phase_timeout
-        last_inner = self.groups[group].inner_round >= self.strategy.num_inner_rounds
-        for msg_id, (message, kind) in zip(ids, items, strict=True):
-            # Replies on the paper's tier links: member -> top, and group model -> server once per
-            # round. With relay="server" the top-level robot's own update stands for that upload.
-            reply_logical = kind == "member" or (last_inner and (
-                kind == "aggregate" or (kind == "own" and self.strategy.relay == "server")))
-            self.pending[msg_id] = _Sent(kind, message.metadata.dst_node_id, group, deadline, reply_logical)
-
-    def fail(self, group: _Group, node_id: int, reason: str) -> None:
-        """Record and log a robot's failure in this round."""
-        group.outcome.failures[self.key[node_id]] = reason
-        log(WARNING, "Round %d: robot %s failed: %s", self.server_round, self.key[node_id], reason)
-
-    def start_group_wave(self, group: _Group) -> None:
-        """Send the seed to the group's members and ``continue`` to its top-level robot."""
-        items = self.strategy.configure_group(self.server_round, group, self.config)
-        group.member_pending = set(group.members)
-        group.member_updates = {}
-        group.own_done = not group.relay_alive
-        group.own_update = None
-        self.push([i for i in items if i[1] == "member"], group.top, logical=True)
-        self.push([i for i in items if i[1] == "own"], group.top, logical=False)
-        self.finish_group_if_ready(group)  # nothing sent: a group of one robot that failed
-
-    def finish_group_if_ready(self, group: _Group) -> None:
-        """Once every member and the top-level robot answered, aggregate the group."""
-        if group.done or group.awaiting_aggregate or group.member_pending or not group.own_done:
-            return
-        if self.strategy.relay == "client" and group.relay_alive:
-            message = self.strategy.configure_aggregate(self.server_round, group, self.config)
-            self.push([(message, "aggregate")], group.top, logical=False)
-            group.awaiting_aggregate = True
-            return
-        group.outcome.aggregated_by = "server"
-        self.complete_inner_round(group, self.strategy.aggregate_group(group))
-
-    def complete_inner_round(self, group: _Group, result: Update | None) -> None:
-        """Start the next inner round from the group model, or keep it as the group's result."""
-        group.awaiting_aggregate = False
-        if result is None:
-            group.done = group.outcome.skipped = True
-            log(WARNING, "Round %d: group of %s had no usable update and is skipped",
-                self.server_round, group.outcome.top)
-            return
-        if group.inner_round < self.strategy.num_inner_rounds:
-            group.inner_round += 1
-            group.seed, group.seed_normaliser = result.arrays, result.normaliser
-            self.start_group_wave(group)
-            return
-        group.result, group.done = result, True
-        group.outcome.num_examples = result.num_examples
-        group.outcome.normaliser = result.normaliser
-
-    def handle(self, sent: _Sent, reply: Message | None, timeout_reason: str | None) -> None:
-        """React to one reply (or time-out) according to the message it answers."""
-        group = self.groups[sent.group]
-        reference = self.global_arrays if sent.kind in ("top", "aggregate") else group.seed
-        update, reason = None, timeout_reason
-        if reply is not None:
-            if sent.kind == "own" and self.strategy.relay == "client":
-                reason = f"error reply: {error_reason(reply)}" if reply.has_error() else None
-            else:
-                try:
-                    update = update_from_reply(reply, reference)
-                except ValueError as err:
-                    reason = str(err)
-        robot = self.key[sent.node_id]
-        if sent.kind == "top":
-            if reason is None:
-                assert update is not None
-                group.seed, group.seed_normaliser = update.arrays, update.normaliser
-            else:
-                self.fail(group, sent.node_id, reason)
-                group.seed, group.seed_normaliser, group.relay_alive = self.global_arrays, 0.0, False
-                group.outcome.aggregated_by = "server"
-                log(WARNING, "Round %d: group of %s trains from the global model", self.server_round, robot)
-            self.start_group_wave(group)
-        elif sent.kind == "member":
-            group.member_pending.discard(sent.node_id)
-            if reason is None:
-                assert update is not None
-                group.member_updates[sent.node_id] = update
-                group.outcome.updates.append(robot)
-            else:
-                self.fail(group, sent.node_id, reason)
-            self.finish_group_if_ready(group)
-        elif sent.kind == "own":
-            group.own_done = True
-            if reason is None:
-                group.outcome.updates.append(robot)
-                group.own_update = update  # None with relay="client": the model stays on the robot
-            else:
-                self.fail(group, sent.node_id, reason)
-                group.relay_alive = False
-            self.finish_group_if_ready(group)
-        elif sent.kind == "aggregate":
-            if reason is None:
-                self.complete_inner_round(group, update)
-            else:
-                self.fail(group, sent.node_id, reason)
-                group.relay_alive = False
-                group.outcome.updates = [k for k in group.outcome.updates if k != robot]
-                group.outcome.aggregated_by = "server"
-                self.complete_inner_round(group, self.strategy.aggregate_group(group))
-
-
-def _member_updates(group: _Group) -> list[Update]:
-    """The members' updates in the group's (key) order, not arrival order: the floating-point sums
-    of an aggregate then never depend on which robot answered first (reproducible runs)."""
-    return [group.member_updates[m] for m in group.members if m in group.member_updates]
-
+    def _log_round(self, outcome: RoundOutcome) -> None:
+        log(INFO, "Round %d: %d updates, %.1fs, logical %.2f MB, physical %.2f MB", outcome.server_round,
+            outcome.num_updates, outcome.seconds, outcome.logical_bytes / 2**20, outcome.physical_bytes / 2**20)
 
 
 def _remap_ranking(ranking: Ranking, reports: Sequence[RobotReport]) -> Ranking:
@@ -739,10 +433,5 @@ def _remap_ranking(ranking: Ranking, reports: Sequence[RobotReport]) -> Ranking:
     if missing:
         raise NotEnoughUpdates(f"robots {missing} of the restored ranking did not answer")
     old_key = {r.node_id: r.key for r in ranking.robots}
-    rows = []
-    for row in ranking.to_rows():
-        row = dict(row)
-        row["node-id"] = node_of[str(row["key"])]
-        row["group"] = node_of[old_key[int(row["group"])]]
-        rows.append(row)
-    return Ranking.from_rows(rows)
+    return Ranking(tuple(replace(r, node_id=node_of[r.key], group=node_of[old_key[r.group]])
+                         for r in sorted(ranking.robots, key=lambda r: natural_key(r.key))))

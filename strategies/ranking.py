@@ -14,8 +14,10 @@ every other robot to exactly one of them. A top-level robot belongs to its own g
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 from logging import INFO, WARNING
+from typing import Any
 
 from flwr.common import log
 
@@ -23,6 +25,8 @@ __all__ = [
     "RobotReport",
     "RankedRobot",
     "Ranking",
+    "Tier",
+    "Grouping",
     "GROUPINGS",
     "data_distribution_score",
     "data_quantity_scores",
@@ -33,7 +37,23 @@ __all__ = [
     "natural_key",
 ]
 
-GROUPINGS = ("balanced", "attribute")
+
+
+class Grouping(StrEnum):
+    """How low-level robots are given to top-level robots (see :func:`assign_groups`)."""
+
+    BALANCED = "balanced"
+    ATTRIBUTE = "attribute"
+
+
+GROUPINGS = tuple(g.value for g in Grouping)
+
+
+class Tier(StrEnum):
+    """A robot's tier after ranking."""
+
+    TOP = "top"
+    LOW = "low"
 
 
 def data_distribution_score(class_counts: Sequence[int] | Mapping[object, int]) -> float:
@@ -120,8 +140,22 @@ class RankedRobot:
     dqs: float
     importance: float
     rank: int  # 0 = most important
-    tier: str  # "top" or "low"
+    tier: Tier
     group: int  # node id of the robot's top-level robot (itself when top-level)
+
+    def __post_init__(self) -> None:
+        # rows read back from a results file carry the tier as a plain string
+        object.__setattr__(self, "tier", Tier(self.tier))
+
+
+def _row_key(name: str) -> str:
+    """Row key of a :class:`RankedRobot` field: ``num_examples`` -> ``num-examples``."""
+    return name.replace("_", "-")
+
+
+def _field_name(key: str) -> str:
+    """The inverse of :func:`_row_key`."""
+    return key.replace("-", "_")
 
 
 @dataclass(frozen=True)
@@ -133,15 +167,11 @@ class Ranking:
     @property
     def top_level(self) -> list[RankedRobot]:
         """Top-level robots, most important first."""
-        return [r for r in sorted(self.robots, key=lambda r: r.rank) if r.tier == "top"]
+        return [r for r in sorted(self.robots, key=lambda r: r.rank) if r.tier == Tier.TOP]
 
     def members(self, top_node_id: int) -> list[RankedRobot]:
         """Low-level robots of ``top_node_id``'s group (the top-level robot itself excluded)."""
         return [r for r in self.robots if r.group == top_node_id and r.node_id != top_node_id]
-
-    def group_size(self, top_node_id: int) -> int:
-        """Total samples of a group, its top-level robot included."""
-        return sum(r.num_examples for r in self.robots if r.group == top_node_id)
 
     def robot(self, node_id: int) -> RankedRobot:
         """Look up one robot by node id."""
@@ -150,42 +180,15 @@ class Ranking:
                 return r
         raise KeyError(f"node {node_id} is not in the ranking")
 
-    def to_rows(self) -> list[dict[str, object]]:
-        """Plain rows (for logs, JSON results and checkpoints), ordered by key."""
-        return [
-            {
-                "node-id": r.node_id,
-                "key": r.key,
-                "num-examples": r.num_examples,
-                "dds": r.dds,
-                "dqs": r.dqs,
-                "importance": r.importance,
-                "rank": r.rank,
-                "tier": r.tier,
-                "group": r.group,
-            }
-            for r in sorted(self.robots, key=lambda r: natural_key(r.key))
-        ]
+    def to_rows(self) -> list[dict[str, Any]]:
+        """Plain rows (for logs, JSON results and checkpoints), ordered by key, kebab-case keys."""
+        return [{_row_key(k): v for k, v in asdict(r).items()}
+                for r in sorted(self.robots, key=lambda r: natural_key(r.key))]
 
     @classmethod
-    def from_rows(cls, rows: Sequence[Mapping[str, object]]) -> Ranking:
+    def from_rows(cls, rows: Sequence[Mapping[str, Any]]) -> Ranking:
         """Rebuild a ranking saved by :meth:`to_rows`."""
-        return cls(
-            tuple(
-                RankedRobot(
-                    node_id=int(row["node-id"]),  # type: ignore[arg-type]
-                    key=str(row["key"]),
-                    num_examples=int(row["num-examples"]),  # type: ignore[arg-type]
-                    dds=float(row["dds"]),  # type: ignore[arg-type]
-                    dqs=float(row["dqs"]),  # type: ignore[arg-type]
-                    importance=float(row["importance"]),  # type: ignore[arg-type]
-                    rank=int(row["rank"]),  # type: ignore[arg-type]
-                    tier=str(row["tier"]),
-                    group=int(row["group"]),  # type: ignore[arg-type]
-                )
-                for row in rows
-            )
-        )
+        return cls(tuple(RankedRobot(**{_field_name(k): v for k, v in row.items()}) for row in rows))
 
 
 def natural_key(key: str) -> tuple[int, int | str]:
@@ -238,7 +241,7 @@ def assign_groups(
     """
     if grouping not in GROUPINGS:
         raise ValueError(f"grouping must be one of {GROUPINGS}, got {grouping!r}")
-    if grouping == "attribute" and not group_attribute:
+    if grouping == Grouping.ATTRIBUTE and not group_attribute:
         raise ValueError("grouping 'attribute' needs group_attribute (e.g. 'location')")
     groups = [-1] * len(reports)
     totals = {t: reports[t].num_examples for t in top_indices}
@@ -248,7 +251,7 @@ def assign_groups(
     low.sort(key=lambda i: (-reports[i].num_examples, natural_key(reports[i].key)))
     for i in low:
         target = None
-        if grouping == "attribute":
+        if grouping == Grouping.ATTRIBUTE:
             value = reports[i].attributes.get(str(group_attribute))
             matches = [t for t in top_indices if reports[t].attributes.get(str(group_attribute)) == value]
             if value is not None and matches:
@@ -315,7 +318,7 @@ def rank_robots(
             dqs=dqs[i],
             importance=importance[i],
             rank=rank_of[i],
-            tier="top" if i in top else "low",
+            tier=Tier.TOP if i in top else Tier.LOW,
             group=reports[groups[i]].node_id,
         )
         for i, r in enumerate(reports)

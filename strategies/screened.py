@@ -3,23 +3,25 @@
 Flower's node sampling waits without bound for ``min_train_nodes`` and draws nodes with the
 unseeded ``random`` module; its FedAvg aggregates whatever arrives, NaN included, in arrival order.
 :class:`ScreenedRounds` sends each round to the known robots still connected, screens every reply
-(:func:`strategies.replies.update_from_reply`), keeps the round's failures, aggregates in robot-key
-order (reproducible sums) and stops with :class:`~strategies.mtf_grasp.NotEnoughUpdates` below
-``min_updates``.
+(:func:`strategies.replies.update_from_reply`: errors, wrong keys/shapes/dtypes, NaN/Inf), keeps
+the round's failures for results files, aggregates in robot-key order (reproducible sums) and stops
+with :class:`~strategies.errors.NotEnoughUpdates` below ``min_updates`` (Flower's loop cannot retry
+a round).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Mapping
 from logging import WARNING
+from typing import Any
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MessageType, MetricRecord, RecordDict
 from flwr.common import log
 from flwr.serverapp import Grid
-from flwr.serverapp.strategy import FedAvg
+from flwr.serverapp.strategy import FedAvg, Result
 
+from .errors import NotEnoughUpdates
 from .fednova import FedNova
-from .mtf_grasp import NotEnoughUpdates
 from .protocol import SERVER_ROUND
 from .ranking import natural_key
 from .replies import update_from_reply
@@ -28,34 +30,43 @@ __all__ = ["ScreenedRounds", "ScreenedFedAvg", "ScreenedFedNova"]
 
 
 class ScreenedRounds:
-    """A mixin that makes FedAvg-style strategies robust: bounded, screened, reproducible rounds.
+    """A mixin for FedAvg-style strategies: bounded, screened, reproducible rounds.
 
-    Flower's node sampling waits without bound for ``min_train_nodes`` and draws nodes with the
-    unseeded ``random`` module; its FedAvg aggregates whatever arrives, NaN included, in arrival
-    order. Here every round goes to the ranked robots still connected, each reply is screened
-    (:func:`strategies.replies.update_from_reply`: errors, wrong keys/shapes/dtypes, NaN/Inf),
-    usable replies are aggregated in robot-key order (reproducible sums), the round's failures
-    are kept for results.json, and fewer than ``min_updates`` usable updates stops the run with
-    :class:`~strategies.mtf_grasp.NotEnoughUpdates` (Flower's loop cannot retry a round).
+    Parameters
+    ----------
+    robot_keys : mapping of int to str
+        The robots of the run: node id -> robot key (e.g. the partition id). Each round goes to
+        those still connected; nobody else is asked.
+    min_updates : int (default: 1)
+        Fewest usable updates for a round to count; fewer raises :class:`NotEnoughUpdates`.
+    round_offset : int (default: 0)
+        Added to Flower's round number in logs and errors (a resumed run restarts Flower's count).
+    **kwargs
+        The parameters of the strategy this mixin is combined with (FedAvg's).
     """
 
-    robot_keys: dict[int, str]  # node id -> robot key, in key order
-    min_updates: int
-    round_offset: int
-    timeout: float
-
-    def setup(self, robot_keys: dict[int, str], min_updates: int, round_offset: int, timeout: float) -> None:
-        """Set the ranked robots (node id -> key) and the round rules."""
+    def __init__(self, *, robot_keys: Mapping[int, str], min_updates: int = 1, round_offset: int = 0,
+                 **kwargs: Any) -> None:
+        super().__init__(**kwargs)
         self.robot_keys = dict(sorted(robot_keys.items(), key=lambda kv: natural_key(kv[1])))
-        self.min_updates, self.round_offset, self.timeout = min_updates, round_offset, timeout
+        self.min_updates, self.round_offset = min_updates, round_offset
+        self.timeout = 3600.0  # the reply timeout of start(), named in "no reply" failures
         self.sent: list[int] = []
         self.disconnected: list[int] = []
         self.last_failures: dict[str, str] = {}
         self.last_updates = 0
 
+    def start(self, grid: Grid, initial_arrays: ArrayRecord, num_rounds: int = 3, timeout: float = 3600,
+              train_config: ConfigRecord | None = None, evaluate_config: ConfigRecord | None = None,
+              evaluate_fn: Callable[[int, ArrayRecord], MetricRecord | None] | None = None) -> Result:
+        """Flower's loop (:meth:`flwr.serverapp.strategy.Strategy.start`), remembering ``timeout``."""
+        self.timeout = timeout
+        return super().start(grid, initial_arrays, num_rounds, timeout, train_config,  # type: ignore[misc]
+                             evaluate_config, evaluate_fn)
+
     def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
                         grid: Grid) -> Iterable[Message]:
-        """The global model to every ranked robot that is still connected (no waiting)."""
+        """The global model to every known robot that is still connected (no waiting)."""
         connected = set(grid.get_node_ids())
         self.sent = [n for n in self.robot_keys if n in connected]
         self.disconnected = [n for n in self.robot_keys if n not in connected]
@@ -98,9 +109,8 @@ class ScreenedRounds:
 
 
 class ScreenedFedAvg(ScreenedRounds, FedAvg):
-    """Flower's own FedAvg with :class:`ScreenedRounds` (call :meth:`setup` before ``start``)."""
+    """Flower's own FedAvg with :class:`ScreenedRounds`."""
 
 
 class ScreenedFedNova(ScreenedRounds, FedNova):
-    """This package's FedNova with :class:`ScreenedRounds` (call :meth:`setup` before ``start``)."""
-
+    """This package's FedNova with :class:`ScreenedRounds`."""

@@ -21,9 +21,9 @@ from mtf_grasp_app.federation.faults import parse_faults
 from mtf_grasp_app.federation.results import RunRecorder
 from mtf_grasp_app.federation.robot import evaluate_arrays
 from mtf_grasp_app.settings import ConfigError, RunSettings
-from strategies import MTFGrasp
+from strategies.errors import NotEnoughUpdates
+from strategies.mtf_grasp import MTFGrasp
 from strategies.metering import MeteredGrid
-from strategies.mtf_grasp import NotEnoughUpdates
 from strategies.nodes import evaluate_robots, query_robots, wait_for_nodes
 from strategies.protocol import EPOCHS, NUM_EXAMPLES, ROUND_OFFSET
 from strategies.ranking import Ranking, RobotReport, natural_key, rank_robots
@@ -212,10 +212,10 @@ def run_vanilla(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport],
     run.recorder.set_ranking(_ranking_rows(ranking, tiers=False))
     if first_round == 1:
         run.recorder.data["initial"] = initial_evaluation(run, arrays)
-    kwargs = dict(fraction_evaluate=0.0, min_available_nodes=1, min_train_nodes=1)
-    strategy = ScreenedFedNova(**kwargs) if settings.strategy == "fednova" else ScreenedFedAvg(**kwargs)
     offset = first_round - 1  # Flower's strategies count rounds from 1
-    strategy.setup(run.keys, settings.min_updates, offset, settings.phase_timeout)
+    strategy_class = ScreenedFedNova if settings.strategy == "fednova" else ScreenedFedAvg
+    strategy = strategy_class(robot_keys=run.keys, min_updates=settings.min_updates, round_offset=offset,
+                              fraction_evaluate=0.0, min_available_nodes=1, min_train_nodes=1)
 
     def evaluate_fn(server_round: int, new_arrays: ArrayRecord) -> MetricRecord | None:
         if server_round == 0:

@@ -1,4 +1,8 @@
-"""The MTF-Grasp strategy on an in-process grid with a numpy ClientApp whose training is exact."""
+"""The MTF-Grasp strategy on an in-process grid with a numpy ClientApp whose training is exact.
+
+Each test has Flower's Prepare / Execute / Assert shape. Expected models are computed by hand from
+:mod:`tests.strategies.toy_app`'s training rule, independently of the strategy's code.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +11,10 @@ import pytest
 from flwr.app import ConfigRecord
 from flwr.serverapp.strategy import FedAvg
 
+from strategies.errors import NotEnoughUpdates
 from strategies.fednova import FedNova
 from strategies.local_grid import LocalGrid
-from strategies.mtf_grasp import MTFGrasp, NotEnoughUpdates
+from strategies.mtf_grasp import MTFGrasp
 from strategies.protocol import EPOCHS
 from tests.strategies import toy_app
 
@@ -17,12 +22,8 @@ N = 7
 
 
 def grid_for(relay: bool = True, n: int = N, extra: dict | None = None) -> LocalGrid:
-    configs = {}
-    for pid in range(n):
-        cfg = {"partition-id": pid, "num-partitions": n}
-        cfg.update((extra or {}).get(pid, {}))
-        configs[5000 + 37 * pid] = cfg
-    return LocalGrid(toy_app.make_app(relay), configs)
+    """The toy federation; ``relay`` gives its ClientApp the relay actions (train.top, ...)."""
+    return LocalGrid(toy_app.make_app(relay), toy_app.node_configs(n, extra))
 
 
 def size(pid: int) -> int:
@@ -48,135 +49,6 @@ def expected_mtf_avg(ranking, e_t: int, e_r: int, start: float) -> float:
     return float(np.average(group_models, weights=group_sizes))
 
 
-def run(strategy, grid, rounds=1, epochs=None):
-    config = ConfigRecord({EPOCHS: epochs}) if epochs is not None else ConfigRecord()
-    return strategy.start(grid, toy_app.initial_arrays(), num_rounds=rounds, timeout=30,
-                          train_config=config)
-
-
-@pytest.mark.parametrize("relay", ["client", "server"])
-def test_mtf_avg_round_matches_hand_computation(relay):
-    grid = grid_for(relay=relay == "client")
-    strategy = MTFGrasp(num_top=2, top_epochs=5, low_epochs=15, relay=relay, min_nodes=N)
-    result = run(strategy, grid)
-    expected = expected_mtf_avg(strategy.ranking, 5, 15, 0.0)
-    np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
-    np.testing.assert_allclose(result.arrays["b"].numpy(), np.full((2, 2), expected + 1.0), rtol=1e-5)
-    outcome = strategy.history[0]
-    assert outcome.num_updates == N and all(not g.failures for g in outcome.groups)
-
-
-def test_ranking_uses_reported_scores_only():
-    grid = grid_for()
-    strategy = MTFGrasp(num_top=2, min_nodes=N)
-    run(strategy, grid)
-    by_key = {r.key: r for r in strategy.ranking.robots}
-    assert by_key["1"].dds == pytest.approx(216 / 88)
-    assert by_key["2"].dds == pytest.approx(105 / 100)
-    # IS = 0.5*DDS + 0.5*DQS; robot 1 (216 samples, DDS 2.45) and robot 0 (DDS 3, 90 samples)
-    assert [r.key for r in strategy.ranking.top_level] == ["1", "0"]
-    queries = [m for m in grid.delivered if m.metadata.message_type == "query"]
-    assert len(queries) == N and all(len(m.content.array_records) == 0 for m in queries)
-
-
-@pytest.mark.parametrize("relay", ["client", "server"])
-def test_logical_bytes_are_two_n_theta(relay):
-    grid = grid_for(relay=relay == "client")
-    strategy = MTFGrasp(num_top=2, relay=relay, min_nodes=N)
-    run(strategy, grid, rounds=2)
-    theta = toy_app.initial_arrays().count_bytes()
-    for outcome in strategy.history:
-        assert outcome.logical_bytes == 2 * N * theta
-        # relaying through the SuperLink: seeds come up and members' models go down again
-        assert outcome.physical_bytes == (3 * N if relay == "client" else 2 * N + 2 * 2) * theta
-
-
-def test_every_robot_its_own_group_without_top_epochs_is_fedavg():
-    mtf = MTFGrasp(num_top=N, top_epochs=0, low_epochs=15, min_nodes=N)
-    mtf_result = run(mtf, grid_for())
-    fedavg_result = run(FedAvg(min_available_nodes=N), grid_for(), epochs=15)
-    for k in ("w", "b"):
-        np.testing.assert_allclose(mtf_result.arrays[k].numpy(), fedavg_result.arrays[k].numpy(), rtol=1e-6)
-
-
-def test_mtf_nova_with_one_group_per_robot_is_fednova():
-    mtf = MTFGrasp(num_top=N, top_epochs=0, low_epochs=3, aggregation="fednova", min_nodes=N)
-    nova = FedNova(min_available_nodes=N)
-    a = run(mtf, grid_for())
-    b = run(nova, grid_for(), epochs=3)
-    np.testing.assert_allclose(a.arrays["w"].numpy(), b.arrays["w"].numpy(), rtol=1e-6)
-
-
-def test_fednova_by_hand_on_toy_app():
-    nova = FedNova(min_available_nodes=N)
-    result = run(nova, grid_for(), epochs=2)
-    p = np.array([size(i) for i in range(N)], dtype=float)
-    p /= p.sum()
-    tau = np.array([2 * toy_app.ROBOTS[i][1] for i in range(N)], dtype=float)
-    delta = np.array([trained(0.0, i, 2) for i in range(N)])
-    expected = (p * tau).sum() * (p * delta / tau).sum()
-    np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
-    # and it is not FedAvg here: step counts differ between robots
-    assert not np.isclose(expected, (p * delta).sum())
-
-
-def test_foreign_client_app_with_plain_train_and_query():
-    # relay=False: the toy app has only @app.train() and @app.query()
-    grid = grid_for(relay=False)
-    strategy = MTFGrasp(num_top=2, relay="server", min_nodes=N)
-    result = run(strategy, grid, rounds=2)
-    assert len(strategy.history) == 2 and all(o.num_updates == N for o in strategy.history)
-    assert {m.metadata.message_type for m in grid.delivered} == {"query", "train"}
-    # two rounds of the same arithmetic as the relayed version
-    expected = expected_mtf_avg(strategy.ranking, 5, 15, 0.0)
-    expected = expected_mtf_avg(strategy.ranking, 5, 15, expected)
-    np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
-
-
-def test_client_relay_requires_relay_actions():
-    # a foreign app without train.top: every top-level robot fails and its group trains from the
-    # global model, aggregated on the server; the run still completes
-    strategy = MTFGrasp(num_top=2, relay="client", min_nodes=N)
-    run(strategy, grid_for(relay=False))
-    outcome = strategy.history[0]
-    assert all(g.aggregated_by == "server" for g in outcome.groups)
-    assert outcome.num_updates == N - 2
-
-
-def test_low_level_failure_is_left_out_and_recorded():
-    grid = grid_for(extra={4: {"fail-on": "always"}})
-    strategy = MTFGrasp(num_top=2, min_nodes=N)
-    run(strategy, grid)
-    failures = strategy.history[0].to_dict()["failures"]
-    assert list(failures) == ["4"] and "configured to fail" in failures["4"]
-    assert strategy.history[0].num_updates == N - 1
-
-
-def test_nan_update_is_rejected():
-    grid = grid_for(extra={5: {"poison": True}})
-    strategy = MTFGrasp(num_top=2, min_nodes=N)
-    result = run(strategy, grid)
-    assert "NaN" in strategy.history[0].to_dict()["failures"]["5"]
-    assert np.isfinite(result.arrays["w"].numpy()).all()
-
-
-def test_offline_robot_times_out():
-    grid = grid_for()
-    strategy = MTFGrasp(num_top=2, min_nodes=N, phase_timeout=0.5, poll_interval=0.05)
-    strategy.rank(grid, timeout=5)
-    grid.offline.add(5000 + 37 * 6)  # robot 6 vanishes after ranking
-    new, outcome = strategy.run_round(grid, 1, toy_app.initial_arrays(), ConfigRecord(), timeout=5)
-    assert new is not None
-    assert "no reply" in outcome.to_dict()["failures"]["6"]
-
-
-def test_not_enough_updates_stops_the_run():
-    everyone_fails = {pid: {"fail-on": "always"} for pid in range(N)}
-    strategy = MTFGrasp(num_top=2, min_nodes=N, min_updates=1, max_round_retries=1)
-    with pytest.raises(NotEnoughUpdates, match="round 1"):
-        run(strategy, grid_for(extra=everyone_fails))
-
-
 def expected_mtf_nova(ranking, e_t: int, e_r: int, start: float) -> float:
     """One MTF-Grasp-Nova round by hand: inner FedNova from the seed, outer FedNova from the global
     model with the relayed normaliser a_top + tau_eff(group)."""
@@ -199,10 +71,201 @@ def expected_mtf_nova(ranking, e_t: int, e_r: int, start: float) -> float:
     return float(start + (q * norms).sum() * (q * (np.array(models) - start) / norms).sum())
 
 
+def run(strategy, grid, rounds=1, epochs=None):
+    config = ConfigRecord({EPOCHS: epochs}) if epochs is not None else ConfigRecord()
+    return strategy.start(grid, toy_app.initial_arrays(), num_rounds=rounds, timeout=30,
+                          train_config=config)
+
+
+@pytest.mark.parametrize("relay", ["client", "server"])
+def test_mtf_avg_round_matches_hand_computation(relay):
+    # Prepare
+    grid = grid_for(relay=relay == "client")
+    strategy = MTFGrasp(num_top=2, top_epochs=5, low_epochs=15, relay=relay, min_nodes=N)
+
+    # Execute
+    result = run(strategy, grid)
+
+    # Assert
+    expected = expected_mtf_avg(strategy.ranking, 5, 15, 0.0)
+    np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
+    np.testing.assert_allclose(result.arrays["b"].numpy(), np.full((2, 2), expected + 1.0), rtol=1e-5)
+    outcome = strategy.history[0]
+    assert outcome.num_updates == N and all(not g.failures for g in outcome.groups)
+
+
+def test_ranking_uses_reported_scores_only():
+    # Prepare
+    grid = grid_for()
+    strategy = MTFGrasp(num_top=2, min_nodes=N)
+
+    # Execute
+    run(strategy, grid)
+
+    # Assert
+    by_key = {r.key: r for r in strategy.ranking.robots}
+    assert by_key["1"].dds == pytest.approx(216 / 88)
+    assert by_key["2"].dds == pytest.approx(105 / 100)
+    # IS = 0.5*DDS + 0.5*DQS; robot 1 (216 samples, DDS 2.45) and robot 0 (DDS 3, 90 samples)
+    assert [r.key for r in strategy.ranking.top_level] == ["1", "0"]
+    queries = [m for m in grid.delivered if m.metadata.message_type == "query"]
+    assert len(queries) == N and all(len(m.content.array_records) == 0 for m in queries)
+
+
+@pytest.mark.parametrize("relay", ["client", "server"])
+def test_logical_bytes_are_two_n_theta(relay):
+    # Prepare
+    grid = grid_for(relay=relay == "client")
+    strategy = MTFGrasp(num_top=2, relay=relay, min_nodes=N)
+
+    # Execute
+    run(strategy, grid, rounds=2)
+
+    # Assert
+    theta = toy_app.initial_arrays().count_bytes()
+    for outcome in strategy.history:
+        assert outcome.logical_bytes == 2 * N * theta
+        # relaying through the SuperLink: seeds come up and members' models go down again
+        assert outcome.physical_bytes == (3 * N if relay == "client" else 2 * N + 2 * 2) * theta
+
+
+def test_every_robot_its_own_group_without_top_epochs_is_fedavg():
+    # Prepare
+    mtf = MTFGrasp(num_top=N, top_epochs=0, low_epochs=15, min_nodes=N)
+    fedavg = FedAvg(min_available_nodes=N)
+
+    # Execute
+    mtf_result = run(mtf, grid_for())
+    fedavg_result = run(fedavg, grid_for(), epochs=15)
+
+    # Assert
+    for k in ("w", "b"):
+        np.testing.assert_allclose(mtf_result.arrays[k].numpy(), fedavg_result.arrays[k].numpy(), rtol=1e-6)
+
+
+def test_mtf_nova_with_one_group_per_robot_is_fednova():
+    # Prepare
+    mtf = MTFGrasp(num_top=N, top_epochs=0, low_epochs=3, aggregation="fednova", min_nodes=N)
+    nova = FedNova(min_available_nodes=N)
+
+    # Execute
+    a = run(mtf, grid_for())
+    b = run(nova, grid_for(), epochs=3)
+
+    # Assert
+    np.testing.assert_allclose(a.arrays["w"].numpy(), b.arrays["w"].numpy(), rtol=1e-6)
+
+
+def test_fednova_by_hand_on_toy_app():
+    # Prepare
+    nova = FedNova(min_available_nodes=N)
+    p = np.array([size(i) for i in range(N)], dtype=float)
+    p /= p.sum()
+    tau = np.array([2 * toy_app.ROBOTS[i][1] for i in range(N)], dtype=float)
+    delta = np.array([trained(0.0, i, 2) for i in range(N)])
+    expected = (p * tau).sum() * (p * delta / tau).sum()
+
+    # Execute
+    result = run(nova, grid_for(), epochs=2)
+
+    # Assert
+    np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
+    # and it is not FedAvg here: step counts differ between robots
+    assert not np.isclose(expected, (p * delta).sum())
+
+
+def test_foreign_client_app_with_plain_train_and_query():
+    # Prepare: relay=False, the toy app has only @app.train() and @app.query()
+    grid = grid_for(relay=False)
+    strategy = MTFGrasp(num_top=2, relay="server", min_nodes=N)
+
+    # Execute
+    result = run(strategy, grid, rounds=2)
+
+    # Assert
+    assert len(strategy.history) == 2 and all(o.num_updates == N for o in strategy.history)
+    assert {m.metadata.message_type for m in grid.delivered} == {"query", "train"}
+    # two rounds of the same arithmetic as the relayed version
+    expected = expected_mtf_avg(strategy.ranking, 5, 15, 0.0)
+    expected = expected_mtf_avg(strategy.ranking, 5, 15, expected)
+    np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
+
+
+def test_client_relay_requires_relay_actions():
+    # Prepare: a foreign app without train.top
+    strategy = MTFGrasp(num_top=2, relay="client", min_nodes=N)
+
+    # Execute
+    run(strategy, grid_for(relay=False))
+
+    # Assert: every top-level robot fails and its group trains from the global model, aggregated
+    # on the server; the run still completes
+    outcome = strategy.history[0]
+    assert all(g.aggregated_by == "server" for g in outcome.groups)
+    assert outcome.num_updates == N - 2
+
+
+def test_low_level_failure_is_left_out_and_recorded():
+    # Prepare
+    grid = grid_for(extra={4: {"fail-on": "always"}})
+    strategy = MTFGrasp(num_top=2, min_nodes=N)
+
+    # Execute
+    run(strategy, grid)
+
+    # Assert
+    failures = strategy.history[0].to_dict()["failures"]
+    assert list(failures) == ["4"] and "configured to fail" in failures["4"]
+    assert strategy.history[0].num_updates == N - 1
+
+
+def test_nan_update_is_rejected():
+    # Prepare
+    grid = grid_for(extra={5: {"poison": True}})
+    strategy = MTFGrasp(num_top=2, min_nodes=N)
+
+    # Execute
+    result = run(strategy, grid)
+
+    # Assert
+    assert "NaN" in strategy.history[0].to_dict()["failures"]["5"]
+    assert np.isfinite(result.arrays["w"].numpy()).all()
+
+
+def test_offline_robot_times_out():
+    # Prepare: robot 6 vanishes after ranking
+    grid = grid_for()
+    strategy = MTFGrasp(num_top=2, min_nodes=N, phase_timeout=0.5, poll_interval=0.05)
+    strategy.rank(grid, timeout=5)
+    grid.offline.add(toy_app.node_id(6))
+
+    # Execute
+    new, outcome = strategy.run_round(grid, 1, toy_app.initial_arrays(), ConfigRecord(), timeout=5)
+
+    # Assert
+    assert new is not None
+    assert "no reply" in outcome.to_dict()["failures"]["6"]
+
+
+def test_not_enough_updates_stops_the_run():
+    # Prepare
+    everyone_fails = {pid: {"fail-on": "always"} for pid in range(N)}
+    strategy = MTFGrasp(num_top=2, min_nodes=N, min_updates=1, max_round_retries=1)
+
+    # Execute / Assert
+    with pytest.raises(NotEnoughUpdates, match="round 1"):
+        run(strategy, grid_for(extra=everyone_fails))
+
+
 @pytest.mark.parametrize("relay", ["client", "server"])
 def test_mtf_nova_round_matches_hand_computation(relay):
+    # Prepare
     strategy = MTFGrasp(num_top=2, top_epochs=2, low_epochs=3, aggregation="fednova", relay=relay, min_nodes=N)
+
+    # Execute
     result = run(strategy, grid_for(relay=relay == "client"))
+
+    # Assert
     expected = expected_mtf_nova(strategy.ranking, 2, 3, 0.0)
     np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
     # not the same as MTF-Grasp-Avg on this data
@@ -210,8 +273,13 @@ def test_mtf_nova_round_matches_hand_computation(relay):
 
 
 def test_inner_rounds_reseed_the_group():
+    # Prepare
     strategy = MTFGrasp(num_top=2, top_epochs=1, low_epochs=2, num_inner_rounds=2, min_nodes=N)
+
+    # Execute
     result = run(strategy, grid_for())
+
+    # Assert
     key = {r.node_id: int(r.key) for r in strategy.ranking.robots}
     models, sizes = [], []
     for top in strategy.ranking.top_level:
@@ -226,3 +294,40 @@ def test_inner_rounds_reseed_the_group():
     np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, np.average(models, weights=sizes)), rtol=1e-5)
     theta = toy_app.initial_arrays().count_bytes()
     assert strategy.history[0].logical_bytes == (2 * N + 2 * (N - 2)) * theta  # one extra seed/upload per member
+
+
+def test_federated_evaluation_is_weighted_by_num_examples():
+    # Prepare: every robot evaluates; the toy app replies accuracy = partition id / 10
+    strategy = MTFGrasp(num_top=2, min_nodes=N, fraction_evaluate=1.0)
+    weights = np.array([size(p) for p in range(N)], dtype=float)
+
+    # Execute
+    result = run(strategy, grid_for())
+
+    # Assert
+    metrics = result.evaluate_metrics_clientapp[1]
+    assert metrics["accuracy"] == pytest.approx(float(np.average(np.arange(N) / 10, weights=weights)))
+
+
+def test_evaluate_metrics_aggr_fn_replaces_the_weighted_mean():
+    # Prepare
+    seen = []
+
+    def best_accuracy(records, weighting_key):
+        seen.append(weighting_key)
+        return type(records[0]["metrics"])({"accuracy": max(float(r["metrics"]["accuracy"]) for r in records)})
+
+    strategy = MTFGrasp(num_top=2, min_nodes=N, fraction_evaluate=1.0, evaluate_metrics_aggr_fn=best_accuracy)
+
+    # Execute
+    result = run(strategy, grid_for())
+
+    # Assert
+    assert result.evaluate_metrics_clientapp[1]["accuracy"] == pytest.approx(0.6)
+    assert seen == ["num-examples"]
+
+
+def test_constructor_is_keyword_only():
+    # Execute / Assert
+    with pytest.raises(TypeError):
+        MTFGrasp(2)  # type: ignore[misc]

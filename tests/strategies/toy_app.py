@@ -1,7 +1,8 @@
 """A numpy-only ClientApp for strategy tests: training moves the model by a known amount.
 
 Robot ``p`` "trains" ``e`` epochs from ``w`` to ``w + e * steps_per_epoch[p] * 0.01 * (p + 1)``
-(each step adds ``0.01 * (p + 1)``), so every aggregate can be computed by hand.
+(each step adds ``0.01 * (p + 1)``), so every aggregate can be computed by hand. Its evaluation
+scores accuracy ``p / 10``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,23 @@ ROBOTS = {
     6: ((8, 8, 8), 2),
 }
 STEP = 0.01
+
+# Node ids of the toy federation: partition p runs on node FIRST_NODE_ID + NODE_ID_STEP * p. Far from
+# the partition ids and spaced by a prime, so a strategy that confused a node id with a robot key,
+# or ordered robots by node id, would give other numbers than the hand computations expect.
+FIRST_NODE_ID = 5000
+NODE_ID_STEP = 37
+
+
+def node_id(partition_id: int) -> int:
+    """The node id the toy federation gives partition ``partition_id``."""
+    return FIRST_NODE_ID + NODE_ID_STEP * partition_id
+
+
+def node_configs(n: int = len(ROBOTS), extra: dict[int, dict] | None = None) -> dict[int, dict[str, object]]:
+    """Node id -> node config of ``n`` toy robots; ``extra[p]`` adds keys to partition ``p``'s config
+    (``fail-on="always"``, ``poison=True``)."""
+    return {node_id(p): {"partition-id": p, "num-partitions": n, **(extra or {}).get(p, {})} for p in range(n)}
 
 
 def initial_arrays() -> ArrayRecord:
@@ -58,6 +76,13 @@ def make_app(relay: bool) -> ClientApp:
         dds = sum(counts) / max(counts) if max(counts) else 0.0
         return Message(RecordDict({"metrics": MetricRecord(
             {NUM_EXAMPLES: sum(counts), "dds": dds, "partition-id": pid})}), reply_to=msg)
+
+    @app.evaluate()
+    def evaluate(msg: Message, context: Context) -> Message:
+        # a score that names the robot, so weighted means can be checked by hand
+        pid, counts, _ = robot(context)
+        return Message(RecordDict({"metrics": MetricRecord(
+            {"accuracy": pid / 10, "loss": float(pid), NUM_EXAMPLES: sum(counts)})}), reply_to=msg)
 
     @app.train()
     def train(msg: Message, context: Context) -> Message:
