@@ -174,3 +174,28 @@ def test_predict_loads_the_model_of_a_federated_run(tiny_synthetic: Path, tmp_pa
     _predict_on_a_synthetic_view(model_file, tiny_synthetic, tmp_path / "fed.png")
     printed = capsys.readouterr().out
     assert "crop 224x224 px" in printed and "model input 32 px, model ggcnn-lite" in printed
+
+
+def test_jacquard_models_of_both_writers_store_no_crop(jacquard_dir: Path, tmp_path: Path, capsys):
+    # train-central and the federated recorder follow one rule: Jacquard's whole images, crop None
+    from flwr.app import ArrayRecord
+
+    from mtf_grasp_app.federation.results import RunRecorder
+    from mtf_grasp_app.settings import RunSettings
+
+    code = main([
+        "train-central", "--dataset", "jacquard", "--data-dir", str(jacquard_dir), "--image-size", "32",
+        "--epochs", "1", "--test-fraction", "0.2", "--threads", "1", "--out", str(tmp_path / "central"),
+    ])
+    assert code == 0
+    assert load_model(tmp_path / "central")[1]["crop_size"] is None
+    settings = RunSettings(dataset="jacquard", data_dir=str(jacquard_dir), image_size=32, crop_size=224)
+    recorder = RunRecorder(tmp_path / "fed", settings, 0, 0)
+    recorder.save_model(ArrayRecord(build_model("ggcnn-lite").state_dict()))
+    assert load_model(tmp_path / "fed")[1]["crop_size"] is None
+
+    stem = jacquard_dir / "1a9fa4c269cfcc1b738e43095496b061" / "0_1a9fa4c269cfcc1b738e43095496b061"
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", str(tmp_path / "fed" / "model.pt"), "--rgb", f"{stem}_RGB.png",
+                 "--depth", f"{stem}_perfect_depth.tiff", "--out", str(tmp_path / "fed.png")]) == 0
+    assert "crop 1024x1024 px at (0, 0)" in capsys.readouterr().out
