@@ -184,7 +184,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", type=Path, required=True, help="depth image (float32 TIFF, metres)")
     parser.add_argument("--out", type=Path, required=True, help="PNG to write")
     parser.add_argument("--annotations", type=Path, default=None, help="Cornell cpos.txt or Jacquard *_grasps.txt")
-    parser.add_argument("--crop-size", type=int, default=None, help="override the checkpoint's crop size (0 = whole image)")
+    parser.add_argument("--crop-size", type=int, default=None,
+                        help="override the model file's crop size (0 = whole image)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -166,6 +166,6 @@ def grasp_accuracy(
         raise ValueError("grasp_accuracy needs at least one image")
     successes = sum(
         pred is not None and is_grasp_success(pred, truth, iou_threshold, angle_threshold)
-        for pred, truth in zip(predictions, ground_truths)
+        for pred, truth in zip(predictions, ground_truths, strict=True)
     )
     return successes / len(predictions)

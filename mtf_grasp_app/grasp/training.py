@@ -116,7 +116,9 @@ class GroundTruthDataset(Protocol):
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]: ...
 
-    def ground_truth(self, index: int) -> np.ndarray: ...
+    def ground_truth(self, index: int) -> np.ndarray:
+        """Positive rectangles ``(k, 4, 2)`` of item ``index``, in its input's pixels."""
+        ...
 
 
 def _model_device(model: nn.Module) -> torch.device:

@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch import nn
 
+from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
 from mtf_grasp_app.grasp.models.equivariant import (
     GROUP_ORDER,
     IRREPS,
@@ -29,7 +30,6 @@ from mtf_grasp_app.grasp.models.equivariant import (
     transform_output,
     transform_regular,
 )
-from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
 
 ELEMENTS = list(range(GROUP_ORDER))
 ROT90 = 1  # element index 4*m + k with k = 1, m = 0

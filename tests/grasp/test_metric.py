@@ -129,7 +129,7 @@ def _exact_convex_iou(a: np.ndarray, b: np.ndarray) -> float:
     if signed_area(b) < 0:
         b = b[::-1]
     inside = a
-    for start, end in zip(b, np.roll(b, -1, axis=0)):
+    for start, end in zip(b, np.roll(b, -1, axis=0), strict=True):
         if len(inside) == 0:
             break
         edge = end - start

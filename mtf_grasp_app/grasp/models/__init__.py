@@ -1,5 +1,7 @@
-"""Grasp networks: input ``(B, 4, S, S)`` RGB-D (channel 0 depth) -> raw maps ``(B, 4, S, S)``
-(quality, cos 2θ, sin 2θ, normalised width) for any ``S`` divisible by 8.
+"""Grasp networks by name: a lazy registry that loads torch and a network only when it is built.
+
+Every network maps an input ``(B, 4, S, S)`` RGB-D (channel 0 depth) to raw maps
+``(B, 4, S, S)`` (quality, cos 2θ, sin 2θ, normalised width) for any ``S`` divisible by 8.
 
 One network per module, each written from its published description (see docs/models.md):
 
@@ -9,9 +11,9 @@ One network per module, each written from its published description (see docs/mo
 * ``"grconvnet"``: GR-ConvNet class (~1.9 M parameters), :mod:`~mtf_grasp_app.grasp.models.grconvnet`;
 * ``"equivariant"``: the paper's D4-equivariant net, :mod:`~mtf_grasp_app.grasp.models.equivariant`.
 
-This package is a lazy registry: importing it loads neither torch nor any network, so the run
-settings can list :data:`MODEL_NAMES` without paying torch's import. :func:`build_model` imports
-the one network module it needs. Adding a model is one line in :data:`MODEL_REGISTRY`.
+Importing this package loads neither torch nor any network, so the run settings can list
+:data:`MODEL_NAMES` without paying torch's import; :func:`build_model` imports the one network
+module it needs. Adding a model is one line in :data:`MODEL_REGISTRY`.
 """
 
 from __future__ import annotations

@@ -218,10 +218,12 @@ class LiftingConv2d(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Regular fields ``(B, C_out * 8, H, W)`` of an image ``(B, C_in, H, W)``."""
         bias = None if self.bias is None else self.bias.repeat_interleave(GROUP_ORDER)
         return F.conv2d(x, self.expanded_weight(), bias, padding=self.kernel_size // 2)
 
     def extra_repr(self) -> str:
+        """The layer's settings, shown by ``print(module)``."""
         return f"{self.in_channels} -> {self.out_fields} regular fields, kernel={self.kernel_size}"
 
 
@@ -269,10 +271,12 @@ class GroupConv2d(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Regular fields ``(B, C_out * 8, H, W)`` of regular fields ``(B, C_in * 8, H, W)``."""
         bias = None if self.bias is None else self.bias.repeat_interleave(GROUP_ORDER)
         return F.conv2d(x, self.expanded_weight(), bias, padding=self.kernel_size // 2)
 
     def extra_repr(self) -> str:
+        """The layer's settings, shown by ``print(module)``."""
         return (
             f"{self.in_fields} -> {self.out_fields} regular fields, kernel={self.kernel_size}"
         )
@@ -309,6 +313,7 @@ class RegularBatchNorm(nn.Module):
         self.register_buffer("running_var", torch.ones(fields))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalise each field with statistics shared by its 8 channels."""
         batch, channels, height, width = x.shape
         if channels != self.fields * GROUP_ORDER:
             raise ValueError(
@@ -329,6 +334,7 @@ class RegularBatchNorm(nn.Module):
         return normed.reshape(batch, channels, height, width)
 
     def extra_repr(self) -> str:
+        """The layer's settings, shown by ``print(module)``."""
         return f"{self.fields} fields, eps={self.eps}, momentum={self.momentum}"
 
 
@@ -352,6 +358,7 @@ class GroupPool(nn.Module):
         self.mode = mode
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """One invariant channel per field: the max or the mean (``mode``) over its 8 channels."""
         batch, channels, height, width = x.shape
         if channels % GROUP_ORDER:
             raise ValueError(f"regular fields need a multiple of 8 channels, got {channels}")
@@ -359,6 +366,7 @@ class GroupPool(nn.Module):
         return grouped.amax(dim=2) if self.mode == "max" else grouped.mean(dim=2)
 
     def extra_repr(self) -> str:
+        """The layer's settings, shown by ``print(module)``."""
         return f"mode={self.mode}"
 
 
@@ -388,6 +396,7 @@ class IrrepProjection(nn.Module):
         self.register_buffer("characters", characters / GROUP_ORDER, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Project each field onto its representation: one channel per field."""
         batch, channels, height, width = x.shape
         fields = len(self.irreps)
         if channels != fields * GROUP_ORDER:
@@ -397,6 +406,7 @@ class IrrepProjection(nn.Module):
         return (grouped * weights).sum(dim=2)
 
     def extra_repr(self) -> str:
+        """The layer's settings, shown by ``print(module)``."""
         return f"irreps={self.irreps}"
 
 
@@ -407,6 +417,7 @@ class RegularMaxPool2d(nn.Module):
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """2x2 max pooling with stride 2 (equivariant for even sides)."""
         height, width = x.shape[-2:]
         if height % 2 or width % 2:
             raise ValueError(
@@ -430,11 +441,13 @@ class RegularUpsample(nn.Module):
         self.mode = mode
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The fields at twice the height and width (``mode`` interpolation)."""
         if self.mode == "nearest":
             return F.interpolate(x, scale_factor=2, mode="nearest")
         return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
 
     def extra_repr(self) -> str:
+        """The layer's settings, shown by ``print(module)``."""
         return f"mode={self.mode}"
 
 
@@ -468,6 +481,7 @@ class RegularResBlock(nn.Module):
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The shortcut of ``x`` plus its two group convolutions, then ReLU."""
         out = self.relu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
         return self.relu(out + self.shortcut(x))
@@ -564,6 +578,7 @@ class EquivariantGraspNet(nn.Module):
         return (-size % multiple) // 2
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw maps ``(B, 4, H, W)`` of an input ``(B, in_channels, H, W)`` with even sides."""
         if x.ndim != 4 or x.shape[1] != self.in_channels:
             raise ValueError(
                 f"EquivariantGraspNet expects input (B, {self.in_channels}, S, S), "
@@ -580,7 +595,7 @@ class EquivariantGraspNet(nn.Module):
             features = block(self.pool(features))
             skips.append(features)
         features = self.bottleneck(self.pool(features))
-        for block, skip in zip(self.decoder, reversed(skips)):
+        for block, skip in zip(self.decoder, reversed(skips), strict=True):
             features = block(torch.cat([self.upsample(features), skip], dim=1))
         out = self.project(self.head(features))
 
