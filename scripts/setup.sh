@@ -9,4 +9,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet torch==2.13.0
+# the strategies library first: the app depends on it and it is not on a package index
+.venv/bin/python -m pip install --quiet -e ./strategies
 .venv/bin/python -m pip install --quiet -e '.[test]'
