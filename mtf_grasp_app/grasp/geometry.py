@@ -21,12 +21,18 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Grasp", "GraspArrays", "corners_of", "grasps_from_corners", "wrap_angle"]
+__all__ = ["Grasp", "GraspArrays", "closing_angle", "corners_of", "grasps_from_corners", "wrap_angle"]
 
 
 def wrap_angle(theta: float | np.ndarray) -> float | np.ndarray:
     """Wrap an angle (radians) to ``[-pi/2, pi/2)``, the period of a parallel-jaw grasp."""
     return (theta + math.pi / 2) % math.pi - math.pi / 2
+
+
+def closing_angle(corners: np.ndarray) -> float:
+    """Angle of the closing axis ``p0 -> p1`` of corners ``(4, 2)``, in ``[-pi/2, pi/2)``."""
+    dx, dy = corners[1] - corners[0]
+    return float(wrap_angle(math.atan2(-dy, dx)))
 
 
 @dataclass(frozen=True)
@@ -57,10 +63,9 @@ class Grasp:
         pts = np.asarray(corners, dtype=np.float64).reshape(4, 2)
         centre = pts.mean(axis=0)
         dx, dy = pts[1] - pts[0]
-        angle = float(wrap_angle(math.atan2(-dy, dx)))
         length = float(math.hypot(dx, dy))
         width = float(np.linalg.norm(pts[2] - pts[1]))
-        return cls(float(centre[0]), float(centre[1]), angle, length, width)
+        return cls(float(centre[0]), float(centre[1]), closing_angle(pts), length, width)
 
     def corners(self) -> np.ndarray:
         """Return the four corners ``(4, 2)`` float64 ordered ``p0, p1, p2, p3``."""

@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from mtf_grasp_app.grasp.geometry import Grasp
+from mtf_grasp_app.grasp.geometry import Grasp, closing_angle
 
 __all__ = [
     "rectangle_iou",
@@ -47,7 +47,7 @@ def _as_angle(rect: Grasp | np.ndarray | float) -> float:
         return rect.angle
     if np.ndim(rect) == 0:
         return float(rect)
-    return Grasp.from_corners(_as_corners(rect)).angle
+    return closing_angle(_as_corners(rect))
 
 
 def rectangle_iou(a: Grasp | np.ndarray, b: Grasp | np.ndarray) -> float:
