@@ -11,6 +11,11 @@ Two baselines are reported next to it, the floor any trained model must clear:
 * **fixed grasp** — always the same grasp: the crop centre, horizontal, with the training set's
   median opening (and the jaw size rule of :mod:`mtf_grasp_app.grasp.decode`).
 
+The data, model, batch size, learning rate, optimiser, seed and augmentation are a run's
+:class:`~mtf_grasp_app.settings.RunSettings` (``--run-config`` or the flags, defaults from
+pyproject); only the centralised schedule (:class:`CentralSchedule`: epochs, per-epoch learning-rate
+schedule, zoom) is its own.
+
 Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size, dataset;
 :func:`mtf_grasp_app.grasp.checkpoint.save_model`) and ``history.json`` (per-epoch figures and the baselines).
 """
@@ -18,49 +23,42 @@ Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from flwr.common import log
-from torch import nn
 
+from mtf_grasp_app.commands.options import add_run_config_option, add_setting_options, settings_from_args
 from mtf_grasp_app.data.dataset import GraspDataset
-from mtf_grasp_app.data.loading import DATASETS, DataSpec, DataSplits, load_data
-from mtf_grasp_app.data.splits import SPLITS
-from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model, save_model
+from mtf_grasp_app.data.loading import DataSplits, load_data
+from mtf_grasp_app.federation.logs import use_flower_console
+from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, save_model
+from mtf_grasp_app.grasp.decode import JAW_FRACTION
+from mtf_grasp_app.grasp.geometry import Grasp
+from mtf_grasp_app.grasp.metric import grasp_accuracy
+from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.grasp.threads import configure_threads
+from mtf_grasp_app.grasp.training import EvalStats, evaluate, train_local
+from mtf_grasp_app.settings import RunSettings
 
 __all__ = [
-    "DEFAULTS",
     "LR_SCHEDULES",
-    "epoch_learning_rate",
+    "CentralResult",
+    "CentralSchedule",
     "configure_parser",
+    "epoch_learning_rate",
     "fixed_grasp_accuracy",
-    "load_checkpoint",
     "run",
-    "save_checkpoint",
     "train_central",
 ]
-
-#: Defaults of :func:`train_central` and the command (measured in docs/pipeline.md).
-DEFAULTS: dict[str, object] = {
-    "model": "ggcnn-lite",
-    "image_size": 96,
-    "crop_size": 224,
-    "epochs": 40,
-    "batch_size": 8,
-    "lr": 1e-3,
-    "lr_schedule": "constant",
-    "optimizer": "adam",
-    "seed": 0,
-    "split": "image-wise",
-    "test_fraction": 0.1,
-}
-
 
 #: Per-epoch learning-rate schedules of :func:`train_central`.
 LR_SCHEDULES = ("cosine", "constant")
@@ -75,16 +73,49 @@ def epoch_learning_rate(lr: float, schedule: str, epoch: int, epochs: int) -> fl
     raise ValueError(f"unknown lr_schedule {schedule!r}; expected one of {', '.join(LR_SCHEDULES)}")
 
 
-def save_checkpoint(
-    path: Path, model: nn.Module, model_name: str, image_size: int, crop_size: int | None, **extra: object
-) -> Path:
-    """Write ``model``'s ``model.pt`` with :func:`mtf_grasp_app.grasp.checkpoint.save_model`."""
-    return save_model(path, model_name, model.state_dict(), image_size, crop_size, **extra)  # type: ignore[arg-type]
 
 
-def load_checkpoint(path: str | Path) -> tuple[nn.Module, dict[str, object]]:
-    """Rebuild a ``model.pt`` with :func:`mtf_grasp_app.grasp.checkpoint.load_model`."""
-    return load_model(path)
+@dataclass(frozen=True)
+class CentralSchedule:
+    """What centralised training adds to a run's settings (its defaults were measured in docs/pipeline.md).
+
+    Attributes
+    ----------
+    epochs : int
+        Passes over the whole training split; one :func:`train_local` call each.
+    lr_schedule : {"constant", "cosine"}
+        ``"constant"``: the run's ``lr`` throughout. ``"cosine"``: epoch ``e`` (1-based) trains at
+        ``lr * (1 + cos(pi * (e - 1) / epochs)) / 2``, from ``lr`` down towards 0.
+    zoom : tuple of float or None
+        Random centre-zoom range for training images (e.g. ``(0.5, 1.0)``); None = none.
+    eval_batch_size : int
+        Images per forward pass when evaluating.
+    """
+
+    epochs: int = 40
+    lr_schedule: str = "constant"
+    zoom: tuple[float, float] | None = None
+    eval_batch_size: int = 32
+
+    def __post_init__(self) -> None:
+        if self.epochs < 0:
+            raise ValueError(f"epochs must be >= 0, got {self.epochs}")
+        epoch_learning_rate(1.0, self.lr_schedule, 1, 1)  # rejects an unknown schedule before any work
+
+
+@dataclass
+class CentralResult:
+    """What :func:`train_central` measured (``history.json`` is its :func:`dataclasses.asdict`)."""
+
+    config: dict[str, Any]  # the run config and the schedule
+    num_train: int
+    num_test: int
+    baselines: dict[str, Any]  # "untrained" and "fixed_grasp"
+    epochs: list[dict[str, float]]  # epoch, train_loss, test_loss, test_accuracy, seconds, lr
+    final_accuracy: float
+    seconds: float
+    checkpoint: str | None = None
+    history: str | None = None
 
 
 def fixed_grasp_accuracy(data: DataSplits) -> tuple[float, dict[str, float]]:
@@ -95,10 +126,6 @@ def fixed_grasp_accuracy(data: DataSplits) -> tuple[float, dict[str, float]]:
     tuple
         The accuracy and the grasp used (``x, y, angle, length, width`` in model-input pixels).
     """
-    from mtf_grasp_app.grasp.decode import JAW_FRACTION
-    from mtf_grasp_app.grasp.geometry import Grasp
-    from mtf_grasp_app.grasp.metric import grasp_accuracy
-
     openings = np.concatenate(
         [np.linalg.norm(g[:, 1] - g[:, 0], axis=-1) for g in data.train.grasps if len(g)]
     )
@@ -109,196 +136,125 @@ def fixed_grasp_accuracy(data: DataSplits) -> tuple[float, dict[str, float]]:
     return float(accuracy), {"x": centre, "y": centre, "angle": 0.0, "length": opening, "width": grasp.width}
 
 
-def train_central(
-    dataset: str = "synthetic",
-    data_dir: str | Path | None = None,
-    categories: str | Path | None = None,
-    model: str = str(DEFAULTS["model"]),
-    image_size: int = int(DEFAULTS["image_size"]),  # type: ignore[arg-type]
-    crop_size: int = int(DEFAULTS["crop_size"]),  # type: ignore[arg-type]
-    epochs: int = int(DEFAULTS["epochs"]),  # type: ignore[arg-type]
-    batch_size: int = int(DEFAULTS["batch_size"]),  # type: ignore[arg-type]
-    lr: float = float(DEFAULTS["lr"]),  # type: ignore[arg-type]
-    lr_schedule: str = str(DEFAULTS["lr_schedule"]),
-    optimizer: str = str(DEFAULTS["optimizer"]),
-    seed: int = int(DEFAULTS["seed"]),  # type: ignore[arg-type]
-    split: str = str(DEFAULTS["split"]),
-    test_fraction: float = float(DEFAULTS["test_fraction"]),  # type: ignore[arg-type]
-    augment: bool = True,
-    zoom: tuple[float, float] | None = None,
-    out: str | Path | None = None,
-    eval_batch_size: int = 32,
-) -> dict[str, object]:
+def _baselines(net: torch.nn.Module, data: DataSplits, test_set: GraspDataset,
+               eval_batch_size: int) -> tuple[EvalStats, dict[str, Any]]:
+    """The floor: the untrained model and one fixed grasp, on the test split."""
+    untrained = evaluate(net, test_set, batch_size=eval_batch_size)
+    fixed_accuracy, fixed_grasp = fixed_grasp_accuracy(data)
+    return untrained, {
+        "untrained": {"test_accuracy": untrained.accuracy, "test_loss": untrained.loss},
+        "fixed_grasp": {"test_accuracy": fixed_accuracy, "grasp": fixed_grasp},
+    }
+
+
+def _train_epochs(net: torch.nn.Module, settings: RunSettings, schedule: CentralSchedule, train_set: GraspDataset,
+                  test_set: GraspDataset) -> list[dict[str, float]]:
+    """One :func:`train_local` call and one test evaluation per epoch."""
+    history: list[dict[str, float]] = []
+    for epoch in range(1, schedule.epochs + 1):
+        epoch_lr = epoch_learning_rate(settings.lr, schedule.lr_schedule, epoch, schedule.epochs)
+        stats = train_local(net, train_set, epochs=1, batch_size=settings.batch_size, lr=epoch_lr,
+                            seed=settings.seed + epoch, optimizer=settings.optimizer)
+        result = evaluate(net, test_set, batch_size=schedule.eval_batch_size)
+        history.append({"epoch": epoch, "train_loss": stats.loss, "test_loss": result.loss,
+                        "test_accuracy": result.accuracy, "seconds": stats.seconds, "lr": epoch_lr})
+        log(logging.INFO, "epoch %d/%d: train loss %.4f, test loss %.4f, test accuracy %.1f%% (%.1f s)", epoch,
+            schedule.epochs, stats.loss, result.loss, 100 * result.accuracy, stats.seconds)
+    return history
+
+
+def train_central(settings: RunSettings, schedule: CentralSchedule | None = None,
+                  out: str | Path | None = None) -> CentralResult:
     """Train one model on the whole training split, evaluating the test split after every epoch.
 
     Parameters
     ----------
-    dataset, data_dir, categories, image_size, crop_size, split, test_fraction
-        Passed to :func:`mtf_grasp_app.data.loading.load_grasp_data` (``seed`` too).
-    model : str
-        A name from :data:`mtf_grasp_app.grasp.models.MODEL_NAMES`.
-    epochs, batch_size, lr, optimizer
-        Training schedule; one :func:`~mtf_grasp_app.grasp.training.train_local` call per epoch.
-    lr_schedule : {"constant", "cosine"}
-        ``"constant"`` (default): ``lr`` throughout. ``"cosine"``: epoch ``e`` (1-based) trains at
-        ``lr * (1 + cos(pi * (e - 1) / epochs)) / 2``, from ``lr`` down towards 0 (on the synthetic
-        set it learned less in 30 epochs: the default GG-CNN underfits, see docs/pipeline.md).
-    seed : int
-        Seeds the split, the weights (``torch.manual_seed``), the shuffling and the augmentation.
-    augment : bool
-        Random multiple-of-90° rotations of the training images.
-    zoom : tuple of float or None
-        Random centre-zoom range for training images (e.g. ``(0.5, 1.0)``); None = none.
+    settings : RunSettings
+        The run's data (``settings.data``), ``model``, ``batch_size``, ``lr``, ``optimizer``,
+        ``augment`` and ``seed`` (which seeds the split, the weights, the shuffling and the
+        augmentation).
+    schedule : CentralSchedule, optional
+        Epochs, learning-rate schedule and zoom (default ``CentralSchedule()``).
     out : str or Path or None
         Folder for ``model.pt`` and ``history.json``; None writes nothing.
-    eval_batch_size : int
-        Images per forward pass when evaluating.
 
     Returns
     -------
-    dict
-        ``config``, ``num_train``, ``num_test``, ``baselines`` (``untrained`` and ``fixed_grasp``
-        accuracy and loss), ``epochs`` (one dict per epoch: ``epoch``, ``train_loss``,
-        ``test_loss``, ``test_accuracy``, ``seconds``), ``final_accuracy``, ``seconds`` and, when
-        ``out`` is given, ``checkpoint`` and ``history`` paths.
+    CentralResult
     """
-    from mtf_grasp_app.grasp.models import build_model
-    from mtf_grasp_app.grasp.training import evaluate, train_local
-
-    if epochs < 0:
-        raise ValueError(f"epochs must be >= 0, got {epochs}")
-    epoch_learning_rate(lr, lr_schedule, 1, 1)  # rejects an unknown schedule before any work
-    config = {
-        "dataset": dataset,
-        "data_dir": None if data_dir is None else str(data_dir),
-        "categories": None if categories is None else str(categories),
-        "model": model,
-        "image_size": image_size,
-        "crop_size": crop_size,
-        "epochs": epochs,
-        "batch_size": batch_size,
-        "lr": lr,
-        "lr_schedule": lr_schedule,
-        "optimizer": optimizer,
-        "seed": seed,
-        "split": split,
-        "test_fraction": test_fraction,
-        "augment": augment,
-        "zoom": None if zoom is None else list(zoom),
-    }
+    schedule = schedule or CentralSchedule()
     started = time.perf_counter()
-    data = load_data(DataSpec(dataset, str(data_dir or ""), str(categories or ""), image_size, crop_size, split,
-                               test_fraction, seed))
-    train_set = GraspDataset(data.train, augment=augment, zoom=zoom, seed=seed)
+    data = load_data(settings.data)
+    train_set = GraspDataset(data.train, augment=settings.augment, zoom=schedule.zoom, seed=settings.seed)
     test_set = GraspDataset(data.test, augment=False)
-
-    torch.manual_seed(seed)
-    net = build_model(model)
-    untrained = evaluate(net, test_set, batch_size=eval_batch_size)
-    fixed_accuracy, fixed_grasp = fixed_grasp_accuracy(data)
-    baselines = {
-        "untrained": {"test_accuracy": untrained.accuracy, "test_loss": untrained.loss},
-        "fixed_grasp": {"test_accuracy": fixed_accuracy, "grasp": fixed_grasp},
-    }
-    log(
-        logging.INFO,
-        f"train-central {model} on {dataset}: {len(data.train)} train / {len(data.test)} test images; "
-        f"baselines: untrained {untrained.accuracy:.1%}, fixed grasp {fixed_accuracy:.1%}",
-    )
-
-    history: list[dict[str, float]] = []
-    for epoch in range(1, epochs + 1):
-        epoch_lr = epoch_learning_rate(lr, lr_schedule, epoch, epochs)
-        stats = train_local(
-            net, train_set, epochs=1, batch_size=batch_size, lr=epoch_lr, seed=seed + epoch, optimizer=optimizer
-        )
-        result = evaluate(net, test_set, batch_size=eval_batch_size)
-        history.append(
-            {
-                "epoch": epoch,
-                "train_loss": stats.loss,
-                "test_loss": result.loss,
-                "test_accuracy": result.accuracy,
-                "seconds": stats.seconds,
-                "lr": epoch_lr,
-            }
-        )
-        log(
-            logging.INFO,
-            f"epoch {epoch}/{epochs}: train loss {stats.loss:.4f}, test loss {result.loss:.4f}, "
-            f"test accuracy {result.accuracy:.1%} ({stats.seconds:.1f} s)",
-        )
-
-    summary: dict[str, object] = {
-        "config": config,
-        "num_train": len(data.train),
-        "num_test": len(data.test),
-        "baselines": baselines,
-        "epochs": history,
-        "final_accuracy": history[-1]["test_accuracy"] if history else untrained.accuracy,
-        "seconds": time.perf_counter() - started,
-    }
+    torch.manual_seed(settings.seed)
+    net = build_model(settings.model)
+    untrained, baselines = _baselines(net, data, test_set, schedule.eval_batch_size)
+    log(logging.INFO, "train-central %s on %s: %d train / %d test images; baselines: untrained %.1f%%, fixed grasp "
+        "%.1f%%", settings.model, settings.dataset, len(data.train), len(data.test), 100 * untrained.accuracy,
+        100 * baselines["fixed_grasp"]["test_accuracy"])
+    history = _train_epochs(net, settings, schedule, train_set, test_set)
+    config = {**settings.to_run_config(), **{f"central-{k.replace('_', '-')}": v for k, v in
+                                             dataclasses.asdict(schedule).items()}}
+    result = CentralResult(config=json.loads(json.dumps(config)), num_train=len(data.train), num_test=len(data.test),
+                           baselines=baselines, epochs=history,
+                           final_accuracy=history[-1]["test_accuracy"] if history else untrained.accuracy,
+                           seconds=time.perf_counter() - started)
     if out is not None:
-        folder = Path(out)
-        checkpoint = save_model(
-            folder / MODEL_FILE, model, net.state_dict(), image_size, data.train.crop_size,  # None: whole images
-            dataset=dataset, epochs=epochs, test_accuracy=float(summary["final_accuracy"]),  # type: ignore[arg-type]
-        )
-        history_path = folder / "history.json"
-        summary["checkpoint"] = str(checkpoint)
-        summary["history"] = str(history_path)
-        history_path.write_text(json.dumps(summary, indent=2) + "\n")
-        log(logging.INFO, f"saved {checkpoint} and {history_path}")
-    return summary
+        _write_outputs(Path(out), net, settings, schedule, data, result)
+    return result
+
+
+def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, schedule: CentralSchedule,
+                   data: DataSplits, result: CentralResult) -> None:
+    """``model.pt`` (the one model format) and ``history.json``."""
+    checkpoint = save_model(
+        folder / MODEL_FILE, settings.model, net.state_dict(), settings.image_size,
+        data.train.crop_size,  # None: whole images (Jacquard)
+        dataset=settings.dataset, epochs=schedule.epochs, test_accuracy=float(result.final_accuracy),
+    )
+    history_path = folder / "history.json"
+    result.checkpoint, result.history = str(checkpoint), str(history_path)
+    history_path.write_text(json.dumps(dataclasses.asdict(result), indent=2) + "\n")
+    log(logging.INFO, "saved %s and %s", checkpoint, history_path)
+
+
+#: Run-config keys the command offers as flags (the rest via --run-config).
+_SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
+                  "optimizer", "seed", "split", "test-fraction", "augment")
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``mtf-grasp train-central``."""
-    from mtf_grasp_app.grasp.models import MODEL_NAMES
-
-    parser.add_argument("--dataset", choices=DATASETS, default="synthetic", help="dataset reader (default: synthetic)")
-    parser.add_argument("--data-dir", type=Path, default=None, help="dataset folder (default synthetic: the built-in set)")
-    parser.add_argument("--categories", type=Path, default=None, help="categories CSV or Cornell z.txt")
-    parser.add_argument("--model", choices=MODEL_NAMES, default=DEFAULTS["model"])
-    parser.add_argument("--image-size", type=int, default=DEFAULTS["image_size"], help="model input side (px)")
-    parser.add_argument("--crop-size", type=int, default=DEFAULTS["crop_size"], help="Cornell crop side (px)")
-    parser.add_argument("--epochs", type=int, default=DEFAULTS["epochs"])
-    parser.add_argument("--batch-size", type=int, default=DEFAULTS["batch_size"])
-    parser.add_argument("--lr", type=float, default=DEFAULTS["lr"], help="(initial) learning rate")
-    parser.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=DEFAULTS["lr_schedule"], help="per-epoch learning rate: cosine decay or constant")
-    parser.add_argument("--optimizer", choices=("adam", "sgd"), default=DEFAULTS["optimizer"])
-    parser.add_argument("--seed", type=int, default=DEFAULTS["seed"])
-    parser.add_argument("--split", choices=SPLITS, default=DEFAULTS["split"])
-    parser.add_argument("--test-fraction", type=float, default=DEFAULTS["test_fraction"])
-    parser.add_argument("--no-augment", action="store_true", help="no random 90° rotations")
-    parser.add_argument("--zoom", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None, help="random centre zoom range, e.g. 0.5 1.0")
+    defaults = CentralSchedule()
+    add_run_config_option(parser)
+    add_setting_options(parser, _SETTING_FLAGS)
+    parser.add_argument("--epochs", type=int, default=defaults.epochs, help=f"default {defaults.epochs}")
+    parser.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
+                        help="per-epoch learning rate: cosine decay or constant")
+    parser.add_argument("--zoom", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
+                        help="random centre zoom range, e.g. 0.5 1.0")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: MTF_GRASP_THREADS or all cores)")
     parser.add_argument("--out", type=Path, default=Path("outputs/central"), help="folder for model.pt and history.json")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``mtf-grasp train-central``; prints the per-epoch table and the baselines."""
-    from mtf_grasp_app.grasp.threads import configure_threads
-
+    use_flower_console()
     configure_threads(args.threads)
-    summary = train_central(
-        dataset=args.dataset, data_dir=args.data_dir, categories=args.categories, model=args.model,
-        image_size=args.image_size, crop_size=args.crop_size, epochs=args.epochs, batch_size=args.batch_size,
-        lr=args.lr, lr_schedule=args.lr_schedule, optimizer=args.optimizer, seed=args.seed, split=args.split,
-        test_fraction=args.test_fraction, augment=not args.no_augment,
-        zoom=None if args.zoom is None else tuple(args.zoom), out=args.out,
-    )
-    baselines = summary["baselines"]
-    print(f"{summary['num_train']} train / {summary['num_test']} test images, model {args.model}")
-    print(f"baseline untrained model : accuracy {baselines['untrained']['test_accuracy']:.1%}")  # type: ignore[index]
-    print(f"baseline fixed grasp     : accuracy {baselines['fixed_grasp']['test_accuracy']:.1%}")  # type: ignore[index]
+    settings = settings_from_args(args, _SETTING_FLAGS)
+    schedule = CentralSchedule(epochs=args.epochs, lr_schedule=args.lr_schedule,
+                               zoom=None if args.zoom is None else (args.zoom[0], args.zoom[1]))
+    result = train_central(settings, schedule, out=args.out)
+    baselines = result.baselines
+    print(f"{result.num_train} train / {result.num_test} test images, model {settings.model}")
+    print(f"baseline untrained model : accuracy {baselines['untrained']['test_accuracy']:.1%}")
+    print(f"baseline fixed grasp     : accuracy {baselines['fixed_grasp']['test_accuracy']:.1%}")
     print(f"{'epoch':>5}  {'train loss':>10}  {'test loss':>9}  {'accuracy':>8}  {'seconds':>7}")
-    for row in summary["epochs"]:  # type: ignore[union-attr]
-        print(
-            f"{row['epoch']:>5}  {row['train_loss']:>10.4f}  {row['test_loss']:>9.4f}  "
-            f"{row['test_accuracy']:>8.1%}  {row['seconds']:>7.1f}"
-        )
-    print(f"final test accuracy {summary['final_accuracy']:.1%} in {summary['seconds']:.0f} s")
-    if "checkpoint" in summary:
-        print(f"checkpoint {summary['checkpoint']}, history {summary['history']}")
+    for row in result.epochs:
+        print(f"{row['epoch']:>5}  {row['train_loss']:>10.4f}  {row['test_loss']:>9.4f}  "
+              f"{row['test_accuracy']:>8.1%}  {row['seconds']:>7.1f}")
+    print(f"final test accuracy {result.final_accuracy:.1%} in {result.seconds:.0f} s")
+    if result.checkpoint:
+        print(f"checkpoint {result.checkpoint}, history {result.history}")
     return 0

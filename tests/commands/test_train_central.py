@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -9,17 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from mtf_grasp_app.commands.train_central import (
-    DEFAULTS,
-    epoch_learning_rate,
-    fixed_grasp_accuracy,
-    load_checkpoint,
-    save_checkpoint,
-    train_central,
-)
 from mtf_grasp_app.commands import main
+from mtf_grasp_app.commands.train_central import CentralSchedule, epoch_learning_rate, fixed_grasp_accuracy, train_central
 from mtf_grasp_app.data import loading
-from tests.helpers import data_spec
+from mtf_grasp_app.grasp.checkpoint import load_model
+from mtf_grasp_app.settings import RunSettings, load_settings
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSplits
 from mtf_grasp_app.data.preprocess import PreparedArrays
@@ -53,10 +48,10 @@ def small_synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny_dataset: Path, tmp_path: Path):
     out = tmp_path / "run"
-    summary = train_central(
-        data_dir=tiny_dataset, image_size=32, crop_size=64, epochs=2, batch_size=4, lr=1e-3,
-        test_fraction=0.2, lr_schedule="cosine", out=out,
-    )
+    settings = load_settings({"data-dir": str(tiny_dataset), "image-size": 32, "crop-size": 64, "batch-size": 4,
+                              "lr": 1e-3, "test-fraction": 0.2})
+    result = train_central(settings, CentralSchedule(epochs=2, lr_schedule="cosine"), out=out)
+    summary = dataclasses.asdict(result)
     assert summary["num_train"] == 8 and summary["num_test"] == 2
     assert [row["epoch"] for row in summary["epochs"]] == [1, 2]
     for row in summary["epochs"]:
@@ -69,21 +64,23 @@ def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny
     assert Path(summary["checkpoint"]) == out / "model.pt"
     assert json.loads((out / "history.json").read_text()) == json.loads(json.dumps(summary))
 
-    model, meta = load_checkpoint(out / "model.pt")
+    model, meta = load_model(out / "model.pt")
     assert (meta["model"], meta["image_size"], meta["crop_size"], meta["dataset"]) == ("ggcnn-lite", 32, 64, "synthetic")
-    data = loading.load_data(data_spec("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2))
+    data = loading.load_data(settings.data)
     reloaded = evaluate(model, GraspDataset(data.test), batch_size=32)
     assert reloaded.accuracy == summary["final_accuracy"]
     assert reloaded.loss == pytest.approx(summary["epochs"][-1]["test_loss"], rel=1e-5)
 
 
 def test_untrained_baseline_is_the_initial_model(tiny_dataset: Path):
-    summary = train_central(data_dir=tiny_dataset, image_size=32, crop_size=64, epochs=0, test_fraction=0.2, seed=5)
+    settings = load_settings({"data-dir": str(tiny_dataset), "image-size": 32, "crop-size": 64, "test-fraction": 0.2,
+                              "seed": 5})
+    result = train_central(settings, CentralSchedule(epochs=0))
     torch.manual_seed(5)
-    data = loading.load_data(data_spec("synthetic", tiny_dataset, image_size=32, crop_size=64, test_fraction=0.2, seed=5))
-    initial = evaluate(build_model(str(DEFAULTS["model"])), GraspDataset(data.test), batch_size=32)
-    assert summary["baselines"]["untrained"]["test_loss"] == pytest.approx(initial.loss, rel=1e-6)
-    assert summary["final_accuracy"] == initial.accuracy and summary["epochs"] == []
+    data = loading.load_data(settings.data)
+    initial = evaluate(build_model(RunSettings().model), GraspDataset(data.test), batch_size=32)
+    assert result.baselines["untrained"]["test_loss"] == pytest.approx(initial.loss, rel=1e-6)
+    assert result.final_accuracy == initial.accuracy and result.epochs == []
 
 
 def _data_with_test_grasps(test_grasps: list[np.ndarray], train_openings: list[float]) -> DataSplits:
@@ -121,21 +118,21 @@ def test_command_on_generated_synthetic_data(small_synthetic: Path, tmp_path: Pa
     assert (out / "model.pt").is_file() and (out / "history.json").is_file()
 
 
-def test_load_checkpoint_rejects_other_files(tmp_path: Path):
-    with pytest.raises(FileNotFoundError, match="missing.pt"):
-        load_checkpoint(tmp_path / "missing.pt")
-    other = tmp_path / "other.pt"
-    torch.save({"weights": torch.zeros(1)}, other)
-    with pytest.raises(ValueError, match="not an mtf-grasp checkpoint"):
-        load_checkpoint(other)
-    wrong = save_checkpoint(tmp_path / "wrong.pt", build_model("ggcnn"), "grconvnet", 32, 64)
-    with pytest.raises(ValueError, match="do not fit model 'grconvnet'"):
-        load_checkpoint(wrong)
-
-
 def test_learning_rate_schedules():
     assert [epoch_learning_rate(0.1, "constant", e, 4) for e in (1, 4)] == [0.1, 0.1]
     cosine = [epoch_learning_rate(0.1, "cosine", e, 4) for e in (1, 2, 3, 4)]
     assert cosine == pytest.approx([0.1, 0.1 * (1 + 2**-0.5) / 2, 0.05, 0.1 * (1 - 2**-0.5) / 2])
     with pytest.raises(ValueError, match="unknown lr_schedule 'step'"):
         epoch_learning_rate(0.1, "step", 1, 4)
+    with pytest.raises(ValueError, match="unknown lr_schedule 'step'"):
+        CentralSchedule(lr_schedule="step")  # before any data is loaded
+    with pytest.raises(ValueError, match="epochs must be >= 0, got -1"):
+        CentralSchedule(epochs=-1)
+
+
+def test_defaults_come_from_the_run_settings_and_the_schedule(tiny_dataset: Path, tmp_path: Path):
+    result = train_central(load_settings({"data-dir": str(tiny_dataset), "image-size": 32, "crop-size": 64}),
+                           CentralSchedule(epochs=0))
+    defaults = RunSettings()
+    assert result.config["model"] == defaults.model and result.config["lr"] == defaults.lr
+    assert result.config["central-epochs"] == 0 and result.config["central-lr-schedule"] == "constant"
