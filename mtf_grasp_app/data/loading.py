@@ -80,6 +80,11 @@ class DataSpec:
     test_fraction: float
     seed: int
 
+    @property
+    def input_crop_size(self) -> int | None:
+        """The crop model inputs are cut with: ``crop_size``, or None where whole images are resized (Jacquard)."""
+        return None if self.dataset == "jacquard" else self.crop_size
+
     def resolved(self) -> DataSpec:
         """The same spec with absolute paths, so one folder named two ways is loaded once."""
         def resolve(path: str) -> str:
@@ -222,7 +227,7 @@ def _load_resolved(spec: DataSpec) -> DataSplits:
     prepared = prepare(
         records,
         image_size=spec.image_size,
-        crop_size=None if spec.dataset == "jacquard" else spec.crop_size,
+        crop_size=spec.input_crop_size,
         categories=labels,
     )
     train_idx, test_idx = split_indices(spec.split, prepared.object_ids, spec.test_fraction, spec.seed)

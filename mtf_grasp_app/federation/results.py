@@ -55,14 +55,6 @@ def _skew(settings: RunSettings) -> str:
     return ""
 
 
-def _input_crop_size(settings: RunSettings) -> int | None:
-    """The crop the model's inputs were cut with: None for Jacquard, whose whole images are resized.
-
-    The same rule as :func:`mtf_grasp_app.data.loading.load_grasp_data` applies to ``crop-size``.
-    """
-    return None if settings.dataset == "jacquard" else settings.crop_size
-
-
 class RunRecorder:
     """Collects a run's figures and writes them as they come."""
 
@@ -128,7 +120,7 @@ class RunRecorder:
         settings = self.settings
         return save_model(
             self.run_dir / MODEL_FILE, settings.model, arrays.to_torch_state_dict(), settings.image_size,
-            _input_crop_size(settings), dataset=settings.dataset, strategy=settings.strategy,
+            settings.data.input_crop_size, dataset=settings.dataset, strategy=settings.strategy,
             rounds=settings.num_server_rounds, seed=settings.seed,
         )
 
