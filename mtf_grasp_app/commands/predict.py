@@ -30,7 +30,14 @@ import cv2
 import numpy as np
 import torch
 
+from mtf_grasp_app.data.cornell import read_rectangles
+from mtf_grasp_app.data.images import read_depth_tiff, read_rgb
+from mtf_grasp_app.data.jacquard import read_jacquard_grasps
+from mtf_grasp_app.data.preprocess import crop_image, crop_window, image_to_model, model_to_image, preprocess_sample
+from mtf_grasp_app.grasp.checkpoint import load_model
+from mtf_grasp_app.grasp.decode import decode_grasps, smooth_maps
 from mtf_grasp_app.grasp.geometry import Grasp
+from mtf_grasp_app.grasp.metric import is_grasp_success
 
 __all__ = ["Prediction", "configure_parser", "draw_prediction", "predict_image", "read_annotations", "run"]
 
@@ -71,9 +78,6 @@ class Prediction:
 
 def read_annotations(path: str | Path) -> np.ndarray:
     """Read ground-truth rectangles ``(k, 4, 2)`` from a Cornell ``cpos.txt`` or Jacquard ``grasps.txt``."""
-    from mtf_grasp_app.data.cornell import read_rectangles
-    from mtf_grasp_app.data.jacquard import read_jacquard_grasps
-
     path = Path(path)
     if path.name.endswith("grasps.txt"):
         rectangles = read_jacquard_grasps(path)
@@ -87,8 +91,6 @@ def read_annotations(path: str | Path) -> np.ndarray:
 
 
 def _to_image_grasp(grasp: Grasp, transform: tuple[float, float, float]) -> Grasp:
-    from mtf_grasp_app.data.preprocess import model_to_image
-
     x, y = model_to_image([[grasp.x, grasp.y]], transform)[0]
     scale = transform[2]
     return Grasp(float(x), float(y), grasp.angle, grasp.length / scale, grasp.width / scale)
@@ -117,10 +119,6 @@ def predict_image(
     annotations : np.ndarray or None
         Ground-truth rectangles in original pixels; they centre the crop and are scored.
     """
-    from mtf_grasp_app.data.preprocess import crop_window, image_to_model, preprocess_sample
-    from mtf_grasp_app.grasp.decode import decode_grasps, smooth_maps
-    from mtf_grasp_app.grasp.metric import is_grasp_success
-
     centre = None
     if annotations is not None:
         mean = np.asarray(annotations, dtype=np.float64).reshape(-1, 2).mean(axis=0)
@@ -156,8 +154,6 @@ def _polygon(corners: np.ndarray, offset: tuple[int, int]) -> np.ndarray:
 
 def draw_prediction(rgb: np.ndarray, prediction: Prediction) -> np.ndarray:
     """The RGB crop ``(side, side, 3)`` uint8 with the annotations (green) and the grasp (red)."""
-    from mtf_grasp_app.data.preprocess import crop_image
-
     left, top, side = prediction.crop
     canvas = np.ascontiguousarray(crop_image(rgb, left, top, side))
     thickness = max(1, side // 224)
@@ -190,9 +186,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``mtf-grasp predict``."""
-    from mtf_grasp_app.data.images import read_depth_tiff, read_rgb
-    from mtf_grasp_app.grasp.checkpoint import load_model
-
     model, meta = load_model(args.checkpoint)
     crop_size = meta["crop_size"] if args.crop_size is None else (args.crop_size or None)
     rgb = read_rgb(args.rgb)
