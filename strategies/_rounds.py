@@ -19,6 +19,7 @@ from flwr.common import log
 from flwr.serverapp import Grid
 
 from .aggregation import aggregate_updates
+from .errors import ProtocolError
 from .metering import array_bytes
 from .outcomes import AggregatedBy, GroupOutcome, RoundOutcome
 from .protocol import (
@@ -28,14 +29,17 @@ from .protocol import (
     EPOCHS,
     NORMALISER,
     NUM_EXAMPLES,
+    REPLIES,
     SERVER_ROUND,
     TRAIN,
     TRAIN_AGGREGATE,
     TRAIN_GROUP,
+    TRAIN_TOP,
+    handler_decorator,
     member_key,
 )
 from .ranking import natural_key
-from .replies import Update, error_reason, update_from_reply
+from .replies import Update, error_reason, missing_handler, update_from_reply
 
 if TYPE_CHECKING:  # the strategy imports this module; the engine only reads its settings
     from .mtf_grasp import MTFGrasp
@@ -303,6 +307,8 @@ class RoundRun:
         """Read one reply (or time-out), then react as the message it answers requires."""
         group = self.groups[sent.group]
         update, reason = None, timeout_reason
+        if reply is not None and reply.has_error():
+            self.stop_if_handler_missing(sent, error_reason(reply))
         if reply is not None:
             if sent.kind == ReplyKind.OWN and not self.by_server:
                 # train.group replies metrics only: the model stays on the robot until aggregation
@@ -314,6 +320,22 @@ class RoundRun:
                 except ValueError as err:
                     reason = str(err)
         self._handlers[sent.kind](group, sent, update, reason)
+
+    def stop_if_handler_missing(self, sent: Sent, reason: str) -> None:
+        """A ClientApp without the handler a message needs fails the same way every round: stop now."""
+        message_type = missing_handler(reason)
+        if message_type is None:
+            return
+        problem = (f"round {self.server_round}: the ClientApp of robot {self.key[sent.node_id]} (node "
+                   f"{sent.node_id}) has no {handler_decorator(message_type)} handler")
+        if message_type in (TRAIN_TOP, TRAIN_GROUP, TRAIN_AGGREGATE):
+            raise ProtocolError(message_type, [sent.node_id], (
+                f"{problem}, which relay='client' needs: it must reply {REPLIES[message_type]} (see "
+                "strategies.relay). A ClientApp with only plain train and query works with relay='server', "
+                "where the server aggregates each group (see docs/strategies.md)"))
+        raise ProtocolError(message_type, [sent.node_id], (
+            f"{problem}: it must reply {REPLIES.get(message_type, 'as strategies.protocol says')} "
+            "(see docs/strategies.md)"))
 
     def _on_top(self, group: GroupState, sent: Sent, update: Update | None, reason: str | None) -> None:
         """The seed arrived (the group's wave starts from it), or the group trains from the global model."""

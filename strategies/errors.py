@@ -7,8 +7,29 @@ strategy module.
 
 from __future__ import annotations
 
-__all__ = ["NotEnoughUpdates"]
+from collections.abc import Sequence
+
+__all__ = ["NotEnoughUpdates", "ProtocolError"]
 
 
 class NotEnoughUpdates(RuntimeError):
     """Raised when too few robots answer, or a round keeps ending with too few usable updates."""
+
+
+class ProtocolError(RuntimeError):
+    """A ClientApp does not answer a message the strategy sends (no handler, or a wrong reply).
+
+    Such a run cannot succeed however long it waits or retries, so it stops at the first sign.
+
+    Attributes
+    ----------
+    message_type : str
+        The message type that was not answered as required (``"query"``, ``"train.top"``, ...).
+    node_ids : tuple of int
+        The nodes whose ClientApp failed that way.
+    """
+
+    def __init__(self, message_type: str, node_ids: Sequence[int], message: str) -> None:
+        super().__init__(message)
+        self.message_type = message_type
+        self.node_ids = tuple(node_ids)

@@ -27,8 +27,12 @@ Faults: a low-level robot that errs, times out or sends an unusable update is le
 group's aggregate (weights renormalised over the rest). A top-level robot that fails in step 1 lets
 its group train from the global model, aggregated on the server; one that fails in steps 2-3 has
 its group aggregated on the server from the members' updates. Rankings are kept for later rounds.
-A round with fewer than ``min_updates`` usable updates is retried ``max_round_retries`` times and
-then stops the run with :class:`NotEnoughUpdates`. Every wait is bounded.
+A round with fewer than ``min_updates`` usable updates, or one in which every top-level (or every
+low-level) robot failed, is retried ``max_round_retries`` times and then stops the run with
+:class:`~strategies.errors.NotEnoughUpdates`. Every wait is bounded, and what cannot succeed stops
+at once: a ClientApp without a handler the run needs (``query``; ``train.top``, ``train.group``
+and ``train.aggregate`` with ``relay="client"``) raises :class:`~strategies.errors.ProtocolError`
+saying what the handler must reply.
 
 This module holds the strategy; the round engine that drives the messages of one round is in
 :mod:`strategies._rounds` and the per-round records are in :mod:`strategies.outcomes`.
@@ -36,6 +40,7 @@ This module holds the strategy; the round engine that drives the messages of one
 
 from __future__ import annotations
 
+import io
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
@@ -46,11 +51,12 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDic
 from flwr.common import log
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import Result, Strategy
-from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords
+from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords, log_strategy_start_info
 
+from ._checks import check_choice, check_integer, check_real
 from ._rounds import RoundRun, train_message
 from .aggregation import AGGREGATIONS, aggregate_updates
-from .errors import NotEnoughUpdates
+from .errors import NotEnoughUpdates, ProtocolError
 from .nodes import evaluate_robots, query_robots, send_and_receive, wait_for_nodes
 from .outcomes import RoundOutcome
 from .protocol import (
@@ -58,12 +64,14 @@ from .protocol import (
     CONFIG_KEY,
     EVALUATE,
     NUM_EXAMPLES,
+    REPLIES,
     SERVER_ROUND,
     TRAIN,
     TRAIN_TOP,
+    handler_decorator,
 )
-from .ranking import GROUPINGS, Ranking, RobotReport, natural_key, rank_robots
-from .replies import Update, error_reason, update_from_reply
+from .ranking import GROUPINGS, Grouping, Ranking, RobotReport, natural_key, rank_robots
+from .replies import Update, error_reason, missing_handler, update_from_reply
 
 __all__ = ["MTFGrasp", "Relay", "RELAYS"]
 
@@ -88,7 +96,7 @@ class MTFGrasp(Strategy):
     Parameters
     ----------
     num_top : int (default: 2)
-        ``j``, the number of top-level robots.
+        ``j``, the number of top-level robots: ``1 <= num_top <= min_nodes``.
     lambda_dds, lambda_dqs : float (default: 0.5, 0.5)
         Weights of DDS and DQS in the importance score.
     top_epochs : int (default: 5)
@@ -108,13 +116,18 @@ class MTFGrasp(Strategy):
     num_inner_rounds : int (default: 1)
         Inner rounds per global round: the group model seeds the group again.
     min_nodes : int (default: 2)
-        Robots that must be connected before ranking (bounded by ``timeout``).
+        Robots that must be connected before ranking, at least ``num_top``. The wait is bounded
+        by ``timeout`` of :meth:`start` and by ``join_patience``; the robots connected when it ends
+        are ranked, and robots that connect later take no part in the run.
     min_updates : int (default: 1)
         Fewest usable robot updates for a round to count.
     max_round_retries : int (default: 1)
         Retries of a round that fell short of ``min_updates`` before :class:`NotEnoughUpdates`.
     phase_timeout : float, optional
         Seconds each robot has to answer one message; defaults to ``timeout`` of :meth:`start`.
+    join_patience : float or None (default: 30.0)
+        The wait for ``min_nodes`` stops early once no new robot connected for this many seconds
+        (a simulation has all its nodes from the start); None waits the whole ``timeout``.
     poll_interval : float (default: 0.2)
         Seconds between pulls of replies.
     key_attribute : str (default: "partition-id")
@@ -147,42 +160,56 @@ class MTFGrasp(Strategy):
         min_updates: int = 1,
         max_round_retries: int = 1,
         phase_timeout: float | None = None,
+        join_patience: float | None = 30.0,
         poll_interval: float = 0.2,
         key_attribute: str = "partition-id",
         fraction_evaluate: float = 0.0,
         ranking: Ranking | None = None,
         evaluate_metrics_aggr_fn: MetricsAggregation | None = None,
     ) -> None:
-        if aggregation not in AGGREGATIONS:
-            raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
-        if relay not in RELAYS:
-            raise ValueError(f"relay must be one of {RELAYS}, got {relay!r}")
-        if grouping not in GROUPINGS:
-            raise ValueError(f"grouping must be one of {GROUPINGS}, got {grouping!r}")
-        if top_epochs < 0 or low_epochs < 0:
-            raise ValueError("top_epochs and low_epochs must be >= 0")
-        if num_inner_rounds < 1:
-            raise ValueError(f"num_inner_rounds must be >= 1, got {num_inner_rounds}")
-        if not 0.0 <= fraction_evaluate <= 1.0:
-            raise ValueError(f"fraction_evaluate must be in [0, 1], got {fraction_evaluate}")
-        self.num_top = num_top
-        self.lambda_dds = lambda_dds
-        self.lambda_dqs = lambda_dqs
-        self.top_epochs = top_epochs
-        self.low_epochs = low_epochs
-        self.aggregation = aggregation
-        self.relay = Relay(relay)
-        self.grouping = grouping
+        owner = type(self).__name__
+        self.num_top = check_integer(owner, "num_top", num_top, 1)
+        self.min_nodes = check_integer(owner, "min_nodes", min_nodes, 1)
+        if self.num_top > self.min_nodes:
+            raise ValueError(
+                f"{owner}: num_top ({num_top}) must be at most min_nodes ({min_nodes}): ranking starts once "
+                f"min_nodes robots are connected and takes num_top of them as top-level robots, so two tiers "
+                f"need num_top < min_nodes"
+            )
+        if self.num_top == self.min_nodes:
+            log(WARNING, "%s: num_top == min_nodes (%d): with only that many robots every robot is its own "
+                "group and there is no low tier", owner, min_nodes)
+        self.lambda_dds = check_real(owner, "lambda_dds", lambda_dds, minimum=0.0)
+        self.lambda_dqs = check_real(owner, "lambda_dqs", lambda_dqs, minimum=0.0)
+        if self.lambda_dds + self.lambda_dqs == 0:
+            raise ValueError(f"{owner}: lambda_dds and lambda_dqs must not both be 0")
+        self.top_epochs = check_integer(owner, "top_epochs", top_epochs, 0)
+        self.low_epochs = check_integer(owner, "low_epochs", low_epochs, 0)
+        self.aggregation = check_choice(owner, "aggregation", aggregation, AGGREGATIONS)
+        self.relay = Relay(check_choice(owner, "relay", relay, RELAYS))
+        self.grouping = check_choice(owner, "grouping", grouping, GROUPINGS)
+        if grouping == Grouping.ATTRIBUTE and not (isinstance(group_attribute, str) and group_attribute):
+            raise ValueError(f"{owner}: grouping='attribute' needs group_attribute, the node attribute to "
+                             f"group by (e.g. 'location'), got {group_attribute!r}")
         self.group_attribute = group_attribute
-        self.num_inner_rounds = num_inner_rounds
-        self.min_nodes = min_nodes
-        self.min_updates = min_updates
-        self.max_round_retries = max_round_retries
-        self.phase_timeout = phase_timeout
-        self.poll_interval = poll_interval
+        self.num_inner_rounds = check_integer(owner, "num_inner_rounds", num_inner_rounds, 1)
+        self.min_updates = check_integer(owner, "min_updates", min_updates, 1)
+        self.max_round_retries = check_integer(owner, "max_round_retries", max_round_retries, 0)
+        self.phase_timeout = (None if phase_timeout is None
+                              else check_real(owner, "phase_timeout", phase_timeout, positive=True))
+        self.join_patience = (None if join_patience is None
+                              else check_real(owner, "join_patience", join_patience, positive=True))
+        self.poll_interval = check_real(owner, "poll_interval", poll_interval, positive=True)
+        if not isinstance(key_attribute, str) or not key_attribute:
+            raise ValueError(f"{owner}: key_attribute must be a non-empty string, got {key_attribute!r}")
         self.key_attribute = key_attribute
-        self.fraction_evaluate = fraction_evaluate
+        self.fraction_evaluate = check_real(owner, "fraction_evaluate", fraction_evaluate, 0.0, 1.0)
+        if ranking is not None and not isinstance(ranking, Ranking):
+            raise TypeError(f"{owner}: ranking must be a strategies.ranking.Ranking (e.g. Ranking.from_rows(rows)), "
+                            f"got {type(ranking).__name__}")
         self.ranking = ranking
+        if evaluate_metrics_aggr_fn is not None and not callable(evaluate_metrics_aggr_fn):
+            raise TypeError(f"{owner}: evaluate_metrics_aggr_fn must be callable, got {evaluate_metrics_aggr_fn!r}")
         self.evaluate_metrics_aggr_fn = evaluate_metrics_aggr_fn or aggregate_metricrecords
         self.history: list[RoundOutcome] = []
         self._current_arrays: ArrayRecord | None = None
@@ -202,21 +229,28 @@ class MTFGrasp(Strategy):
     def rank(self, grid: Grid, timeout: float, config: ConfigRecord | None = None) -> Ranking:
         """Ask every connected robot for its scores, then :meth:`rank_reports`.
 
-        Robots that do not answer within ``timeout`` are left out.
+        Robots that do not answer within ``timeout`` are left out; a ClientApp without a
+        ``query`` handler (or whose reply lacks ``num-examples``/``dds``) stops the run at once
+        with a :class:`~strategies.errors.ProtocolError`.
         """
-        node_ids = wait_for_nodes(grid, self.min_nodes, timeout)
-        return self.rank_reports(query_robots(grid, node_ids, timeout, config, self.key_attribute,
-                                              self.poll_interval))
+        node_ids = wait_for_nodes(grid, self.min_nodes, timeout, patience=self.join_patience)
+        failures: dict[int, str] = {}
+        reports = query_robots(grid, node_ids, timeout, config, self.key_attribute, self.poll_interval,
+                               failures, strict=True)
+        if len(reports) < self.min_nodes:
+            reasons = "; ".join(f"node {n}: {why}" for n, why in sorted(failures.items()))
+            raise NotEnoughUpdates(f"only {len(reports)} of {len(node_ids)} robots answered the ranking query, "
+                                   f"min_nodes={self.min_nodes}: {reasons}")
+        return self.rank_reports(reports)
 
     def rank_reports(self, reports: Sequence[RobotReport]) -> Ranking:
         """Rank robots from their reports (or re-map a restored ranking onto today's node ids).
 
-        Fewer than ``min_nodes`` or ``num_top`` reports is an error.
+        Fewer than ``min_nodes`` reports is an error.
         """
-        if len(reports) < max(self.min_nodes, self.num_top):
+        if len(reports) < self.min_nodes:
             raise NotEnoughUpdates(
-                f"only {len(reports)} robots answered the ranking query; need at least "
-                f"{max(self.min_nodes, self.num_top)} (min-nodes, num-top={self.num_top})"
+                f"only {len(reports)} robots answered the ranking query; need at least min_nodes={self.min_nodes}"
             )
         if self.ranking is not None:
             self.ranking = _remap_ranking(self.ranking, reports)
@@ -311,12 +345,20 @@ class MTFGrasp(Strategy):
     def aggregate_evaluate(self, server_round: int, replies: Iterable[Message]) -> MetricRecord | None:
         """The robots' evaluation metrics by ``evaluate_metrics_aggr_fn`` (weighted by ``num-examples``).
 
-        Error replies and replies without a ``num-examples`` metric are logged and left out.
+        Error replies and replies without a ``num-examples`` metric are logged and left out; a
+        ClientApp without an ``evaluate`` handler stops the run (:class:`~strategies.errors.ProtocolError`).
         """
         usable = []
         for reply in replies:
             if reply.has_error():
-                log(WARNING, "Evaluation failed on node %d: %s", reply.metadata.src_node_id, error_reason(reply))
+                reason = error_reason(reply)
+                if missing_handler(reason) == EVALUATE:
+                    raise ProtocolError(EVALUATE, [reply.metadata.src_node_id], (
+                        f"round {server_round}: the ClientApp of node {reply.metadata.src_node_id} has no "
+                        f"{handler_decorator(EVALUATE)} handler, which fraction_evaluate={self.fraction_evaluate} "
+                        f"needs: it must reply {REPLIES[EVALUATE]}. Without one, set fraction_evaluate=0 "
+                        "and evaluate on the server with start(evaluate_fn=...)"))
+                log(WARNING, "Evaluation failed on node %d: %s", reply.metadata.src_node_id, reason)
                 continue
             metrics = next(iter(reply.content.metric_records.values()), None)
             if metrics is None or NUM_EXAMPLES not in metrics:
@@ -359,10 +401,13 @@ class MTFGrasp(Strategy):
         after every round so the caller can save results and checkpoints as they happen.
         """
         log(INFO, "Starting %s strategy:", self.__class__.__name__)
+        log_strategy_start_info(num_rounds, initial_arrays, train_config, evaluate_config)
         self.summary()
+        log(INFO, "")
         train_config = ConfigRecord() if train_config is None else train_config
         evaluate_config = ConfigRecord() if evaluate_config is None else evaluate_config
         result = Result(arrays=initial_arrays)
+        started = time.time()
         if not self._ranked:
             self.rank(grid, timeout)
         if evaluate_fn and first_round == 1:
@@ -373,14 +418,16 @@ class MTFGrasp(Strategy):
             log(INFO, "[ROUND %s/%s]", server_round, num_rounds)
             arrays, outcome = self._train_round(grid, server_round, arrays, train_config, timeout)
             result.arrays = arrays
+            self._log_round(outcome)
             if outcome.train_metrics is not None:
+                log(INFO, "\t└──> Aggregated MetricRecord: %s", outcome.train_metrics)
                 result.train_metrics_clientapp[server_round] = outcome.train_metrics
             self.history.append(outcome)
             federated, central = self._evaluate_round(grid, server_round, arrays, evaluate_config, timeout,
                                                       evaluate_fn, result)
-            self._log_round(outcome)
             if on_round_end is not None:
                 on_round_end(server_round, arrays, outcome, central or federated)
+        self._log_final(result, started)
         return result
 
     def _initial_evaluation(self, arrays: ArrayRecord, evaluate_fn: EvaluateFn, result: Result) -> None:
@@ -392,19 +439,35 @@ class MTFGrasp(Strategy):
 
     def _train_round(self, grid: Grid, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
                      timeout: float) -> tuple[ArrayRecord, RoundOutcome]:
-        """Run a round, retrying it up to ``max_round_retries`` times while it falls short."""
+        """Run a round, retrying it up to ``max_round_retries`` times while it falls short.
+
+        A round falls short with fewer than ``min_updates`` usable updates, or when a whole tier's
+        updates were lost (every top-level robot, or every low-level robot, failed): the global
+        model would then silently be one tier's.
+        """
         failed_attempts: list[dict[str, object]] = []
         for attempt in range(1, self.max_round_retries + 2):
             new_arrays, outcome = self.run_round(grid, server_round, arrays, config, timeout)
             outcome.attempts, outcome.failed_attempts = attempt, failed_attempts
-            if new_arrays is not None and outcome.num_updates >= self.min_updates:
+            lost = outcome.lost_tiers()
+            if new_arrays is not None and outcome.num_updates >= self.min_updates and not lost:
                 return new_arrays, outcome
-            log(WARNING, "Round %d attempt %d: %d usable updates (minimum %d)", server_round,
-                attempt, outcome.num_updates, self.min_updates)
+            if lost:
+                log(WARNING, "Round %d attempt %d: every %s-level robot's update was lost", server_round,
+                    attempt, " and every ".join(lost))
+            else:
+                log(WARNING, "Round %d attempt %d: %d usable updates (minimum %d)", server_round,
+                    attempt, outcome.num_updates, self.min_updates)
             failed_attempts = [*failed_attempts, {"updates": outcome.num_updates, "failures": outcome.failures}]
+        attempts = self.max_round_retries + 1
+        if new_arrays is not None and outcome.num_updates >= self.min_updates:
+            raise NotEnoughUpdates(
+                f"round {server_round}: every {' and every '.join(lost)}-level robot's update was lost in "
+                f"each of {attempts} attempts; failures: {outcome.failures}"
+            )
         raise NotEnoughUpdates(
             f"round {server_round}: fewer than min-updates={self.min_updates} usable updates "
-            f"after {self.max_round_retries + 1} attempts; failures: {outcome.failures}"
+            f"after {attempts} attempts; failures: {outcome.failures}"
         )
 
     def _evaluate_round(self, grid: Grid, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
@@ -415,15 +478,33 @@ class MTFGrasp(Strategy):
                                    timeout, self.poll_interval)
         federated = self.aggregate_evaluate(server_round, replies)
         if federated is not None:
+            log(INFO, "\t└──> Aggregated MetricRecord: %s", federated)
             result.evaluate_metrics_clientapp[server_round] = federated
-        central = evaluate_fn(server_round, arrays) if evaluate_fn else None
-        if central is not None:
-            result.evaluate_metrics_serverapp[server_round] = central
+        central = None
+        if evaluate_fn:
+            log(INFO, "Global evaluation")
+            central = evaluate_fn(server_round, arrays)
+            log(INFO, "\t└──> MetricRecord: %s", central)
+            if central is not None:
+                result.evaluate_metrics_serverapp[server_round] = central
         return federated, central
 
     def _log_round(self, outcome: RoundOutcome) -> None:
+        """One line per round: updates, time and model traffic."""
         log(INFO, "Round %d: %d updates, %.1fs, logical %.2f MB, physical %.2f MB", outcome.server_round,
             outcome.num_updates, outcome.seconds, outcome.logical_bytes / 2**20, outcome.physical_bytes / 2**20)
+
+    @staticmethod
+    def _log_final(result: Result, started: float) -> None:
+        """The closing lines Flower's ``Strategy.start`` logs: run time and the whole Result."""
+        log(INFO, "")
+        log(INFO, "Strategy execution finished in %.2fs", time.time() - started)
+        log(INFO, "")
+        log(INFO, "Final results:")
+        log(INFO, "")
+        for line in io.StringIO(str(result)):
+            log(INFO, "\t%s", line.strip("\n"))
+        log(INFO, "")
 
 
 def _remap_ranking(ranking: Ranking, reports: Sequence[RobotReport]) -> Ranking:

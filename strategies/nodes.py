@@ -1,6 +1,8 @@
 """Talking to robots outside training: waiting for them, asking their scores, evaluating them.
 
-Every wait here is bounded (Flower's own node sampling waits without bound).
+Every wait here is bounded (Flower's own node sampling waits without bound), and a wait that
+cannot succeed stops early: no node joining for ``patience`` seconds, or a ClientApp that has no
+``query`` handler.
 """
 
 from __future__ import annotations
@@ -13,26 +15,62 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDic
 from flwr.common import log
 from flwr.serverapp import Grid
 
-from .protocol import ARRAYS_KEY, CONFIG_KEY, DDS, EVALUATE, NUM_EXAMPLES, QUERY
+from .errors import ProtocolError
+from .protocol import ARRAYS_KEY, CONFIG_KEY, DDS, EVALUATE, NUM_EXAMPLES, QUERY, REPLIES, handler_decorator
 from .ranking import RobotReport
-from .replies import error_reason
+from .replies import error_reason, missing_handler
 
 __all__ = ["wait_for_nodes", "send_and_receive", "parse_report", "query_robots", "evaluate_robots"]
 
 
-def wait_for_nodes(grid: Grid, num_nodes: int, timeout: float, poll_interval: float = 1.0) -> list[int]:
+def wait_for_nodes(grid: Grid, num_nodes: int, timeout: float, poll_interval: float = 1.0,
+                   patience: float | None = None) -> list[int]:
     """Wait until ``num_nodes`` nodes are connected, at most ``timeout`` seconds.
 
-    Returns the sorted node ids; raises TimeoutError saying how many connected.
+    Parameters
+    ----------
+    grid : Grid
+        The run's grid.
+    num_nodes : int
+        Nodes needed.
+    timeout : float
+        Longest wait, in seconds.
+    poll_interval : float (default: 1.0)
+        Seconds between looks at the connected nodes.
+    patience : float, optional
+        Stop early once no new node joined for this many seconds (a simulation has all its
+        ``num-supernodes`` nodes from the start; a deployment's SuperNodes usually connect before
+        the run). None waits the whole ``timeout``.
+
+    Returns
+    -------
+    list of int
+        The sorted node ids.
+
+    Raises
+    ------
+    TimeoutError
+        Saying how many nodes connected, and why the wait ended.
     """
-    deadline = time.monotonic() + timeout
+    started = time.monotonic()
+    deadline = started + timeout
+    count, changed = -1, started
     while True:
         node_ids = sorted(grid.get_node_ids())
         if len(node_ids) >= num_nodes:
             return node_ids
-        if time.monotonic() >= deadline:
+        now = time.monotonic()
+        if len(node_ids) != count:
+            count, changed = len(node_ids), now
+        if now >= deadline:
             raise TimeoutError(
                 f"only {len(node_ids)} of the {num_nodes} required nodes connected within {timeout:.0f}s"
+            )
+        if patience is not None and now - changed >= patience:
+            raise TimeoutError(
+                f"only {len(node_ids)} of the {num_nodes} required nodes connected, and none joined in the "
+                f"last {patience:.0f}s (waited {now - started:.0f}s of {timeout:.0f}s): lower min_nodes to "
+                f"the robots that exist (a simulation's num-supernodes) or start the missing SuperNodes"
             )
         log(INFO, "Waiting for nodes: %d of %d connected", len(node_ids), num_nodes)
         time.sleep(poll_interval)
@@ -89,11 +127,14 @@ def parse_report(reply: Message, key_attribute: str = "partition-id") -> RobotRe
 
 def query_robots(grid: Grid, node_ids: Sequence[int], timeout: float, config: ConfigRecord | None = None,
                  key_attribute: str = "partition-id", poll_interval: float = 0.2,
-                 failures: dict[int, str] | None = None) -> list[RobotReport]:
+                 failures: dict[int, str] | None = None, strict: bool = False) -> list[RobotReport]:
     """Ask robots for their DDS and sample count; robots that fail or stay silent are left out.
 
     ``failures``, when given, receives node id -> why that robot was left out (its error reply,
     e.g. a dataset it cannot read, or its silence), so a caller can stop with the robots' reasons.
+    With ``strict``, a ClientApp without a ``query`` handler, or one whose reply lacks
+    ``num-examples`` or ``dds``, raises one :class:`~strategies.errors.ProtocolError` for all
+    such nodes instead: no retry or longer wait could make that run succeed.
     """
     failures = {} if failures is None else failures
     messages = [
@@ -101,12 +142,21 @@ def query_robots(grid: Grid, node_ids: Sequence[int], timeout: float, config: Co
         for n in node_ids
     ]
     reports = []
+    no_handler: list[int] = []
+    malformed: dict[int, str] = {}
     for reply in send_and_receive(grid, messages, timeout, poll_interval):
+        node_id = reply.metadata.src_node_id
         try:
             reports.append(parse_report(reply, key_attribute))
         except ValueError as err:
-            failures[reply.metadata.src_node_id] = error_reason(reply) if reply.has_error() else str(err)
+            failures[node_id] = error_reason(reply) if reply.has_error() else str(err)
+            if reply.has_error() and missing_handler(failures[node_id]) == QUERY:
+                no_handler.append(node_id)
+            elif not reply.has_error():
+                malformed[node_id] = str(err)
             log(WARNING, "Robot left out: %s", err)
+    if strict and (no_handler or malformed):
+        raise _query_protocol_error(sorted(no_handler), malformed)
     answered = {r.node_id for r in reports}
     for node_id in node_ids:
         if node_id not in answered and node_id not in failures:
@@ -115,6 +165,18 @@ def query_robots(grid: Grid, node_ids: Sequence[int], timeout: float, config: Co
     if len({r.key for r in reports}) != len(reports):
         raise ValueError(f"robots report duplicate '{key_attribute}' values: {[r.key for r in reports]}")
     return reports
+
+
+def _query_protocol_error(no_handler: list[int], malformed: dict[int, str]) -> ProtocolError:
+    """One error for every node whose ClientApp cannot take part in the ranking."""
+    if no_handler:
+        problem = f"the ClientApp of node(s) {', '.join(map(str, no_handler))} has no {handler_decorator(QUERY)} handler"
+    else:
+        problem = "; ".join(malformed[n] for n in sorted(malformed))
+    nodes = no_handler or sorted(malformed)
+    return ProtocolError(QUERY, nodes, f"{problem}. The strategy ranks the robots before the first round: "
+                                       f"every ClientApp must answer 'query' with {REPLIES[QUERY]} "
+                                       "(see docs/strategies.md)")
 
 
 def evaluate_robots(grid: Grid, keys: Mapping[int, str], timeout: float, config: ConfigRecord | None = None,

@@ -102,6 +102,20 @@ class RoundOutcome:
         """Model bytes through the SuperLink."""
         return self.traffic.physical
 
+    def lost_tiers(self) -> list[str]:
+        """The tiers with robots none of whose updates reached the global model this round.
+
+        ``"top"`` when no top-level robot's own update is in its group model, ``"low"`` when the
+        groups have low-level robots and none of theirs is.
+        """
+        lost = []
+        if self.groups and not any(g.top in g.updates for g in self.groups):
+            lost.append("top")
+        members = {m for g in self.groups for m in g.members}
+        if members and not members & {u for g in self.groups for u in g.updates}:
+            lost.append("low")
+        return lost
+
     def to_dict(self) -> dict[str, Any]:
         """Plain dict for results files (``failures`` gathered from the groups)."""
         return {**results_dict(self), "failures": self.failures}

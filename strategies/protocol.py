@@ -44,6 +44,8 @@ __all__ = [
     "TRAIN_GROUP",
     "TRAIN_AGGREGATE",
     "EVALUATE",
+    "REPLIES",
+    "handler_decorator",
     "member_key",
 ]
 
@@ -74,3 +76,23 @@ EVALUATE = "evaluate"
 def member_key(index: int) -> str:
     """Record key of the ``index``-th member update inside a ``train.aggregate`` message."""
     return f"member-{index}"
+
+
+# What a ClientApp's handler must reply, per message type (the table above, for error messages).
+REPLIES = {
+    QUERY: "a MetricRecord with 'num-examples' (its training samples) and 'dds' "
+           "(strategies.ranking.data_distribution_score of its label counts), optionally 'partition-id'",
+    TRAIN: "the model trained config['local-epochs'] epochs from 'arrays', and a MetricRecord with "
+           "'num-examples' (and 'num-steps' or 'normaliser' for FedNova)",
+    TRAIN_TOP: "as 'train', keeping the trained model in context.state as its group's seed",
+    TRAIN_GROUP: "a MetricRecord with 'num-examples' after config['local-epochs'] more epochs from the kept "
+                 "seed, keeping that model in context.state",
+    TRAIN_AGGREGATE: "the group model from strategies.relay.aggregate_group and its MetricRecord",
+    EVALUATE: "a MetricRecord with 'num-examples' and the evaluation metrics of 'arrays'",
+}
+
+
+def handler_decorator(message_type: str) -> str:
+    """The ClientApp decorator that registers a handler: ``"train.top"`` -> ``@app.train("top")``."""
+    category, _, action = message_type.partition(".")
+    return f'@app.{category}("{action}")' if action else f"@app.{category}()"

@@ -13,12 +13,15 @@ from flwr.common import log
 from .aggregation import check_update
 from .protocol import NUM_EXAMPLES, NUM_STEPS, NORMALISER
 
-__all__ = ["Update", "Rejection", "error_reason", "screen_train_replies", "update_from_reply"]
+__all__ = ["Update", "Rejection", "error_reason", "missing_handler", "screen_train_replies", "update_from_reply"]
 
 # Flower's SuperNode and simulation engine report a ClientApp's exception as
 # "<class 'TYPE'>:<'TEXT'>"; under Ray, TEXT is a traceback ending in "Message: <the exception's text>".
 _FLOWER_REASON = re.compile(r"<class '([^']*)'>:<'(.*)'>", re.DOTALL)
 _RAY_MESSAGE = "Message: "
+# What flwr.clientapp.ClientApp raises for a message type it has no handler for (flwr 1.42).
+_NO_HANDLER = re.compile(r"No (train|evaluate|query) function registered with name '(\w+)'")
+_DEFAULT_ACTION = "default"
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,19 @@ def error_reason(reply: Message) -> str:
     if _RAY_MESSAGE in text:
         return text.rsplit(_RAY_MESSAGE, 1)[1].strip()
     return f"{kind.rsplit('.', 1)[-1]}: {text.strip()}"
+
+
+def missing_handler(reason: str) -> str | None:
+    """The message type a ClientApp has no handler for, when an error reason says so.
+
+    ``"No train function registered with name 'top'"`` (under any of Flower's wrappings) gives
+    ``"train.top"``; a reason that is about anything else gives None.
+    """
+    match = _NO_HANDLER.search(reason)
+    if match is None:
+        return None
+    category, action = match.groups()
+    return category if action == _DEFAULT_ACTION else f"{category}.{action}"
 
 
 def update_from_reply(reply: Message, reference: ArrayRecord | None) -> Update:

@@ -296,18 +296,20 @@ def corrupting_app(kinds: Mapping[int, str]):
 
 
 def test_malformed_updates_are_rejected_and_counted():
-    kinds = {2: "keys", 3: "shape", 4: "dtype", 5: "inf", 6: "no-metrics"}
+    # robots 0 and 1 are the top-level robots; one robot of each tier (1, 6) stays sound, since a
+    # round in which a whole tier's updates were lost does not count
+    kinds = {0: "keys", 2: "shape", 3: "dtype", 4: "inf", 5: "no-metrics"}
     nodes = {5000 + 37 * p: {"partition-id": p, "num-partitions": 7} for p in range(7)}
     strategy = MTFGrasp(num_top=2, relay="server", min_nodes=7)
     result = strategy.start(LocalGrid(corrupting_app(kinds), nodes), toy_app.initial_arrays(), num_rounds=1,
                             timeout=30)
     failures = strategy.history[0].to_dict()["failures"]
-    assert set(failures) == {"2", "3", "4", "5", "6"}  # robots 0 and 1 are the top-level robots
-    assert failures["2"] == "wrong keys (missing ['b'], unexpected ['extra'])"
-    assert failures["3"] == "array 'w' has shape (4,), expected (3,)"
-    assert failures["4"] == "array 'w' has dtype float64, expected float32"
-    assert failures["5"] == "array 'w' holds NaN or Inf"
-    assert failures["6"] == "expected exactly one MetricRecord, got 0"
+    assert set(failures) == {"0", "2", "3", "4", "5"}
+    assert failures["0"] == "wrong keys (missing ['b'], unexpected ['extra'])"
+    assert failures["2"] == "array 'w' has shape (4,), expected (3,)"
+    assert failures["3"] == "array 'w' has dtype float64, expected float32"
+    assert failures["4"] == "array 'w' holds NaN or Inf"
+    assert failures["5"] == "expected exactly one MetricRecord, got 0"
     assert strategy.history[0].num_updates == 2
     assert np.isfinite(result.arrays["w"].numpy()).all()
 

@@ -6,9 +6,11 @@ Each test has Flower's Prepare / Execute / Assert shape. Expected models are com
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
-from flwr.app import ConfigRecord
+from flwr.app import ConfigRecord, MetricRecord
 from flwr.serverapp.strategy import FedAvg
 
 from strategies.errors import NotEnoughUpdates
@@ -191,20 +193,6 @@ def test_foreign_client_app_with_plain_train_and_query():
     np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
 
 
-def test_client_relay_requires_relay_actions():
-    # Prepare: a foreign app without train.top
-    strategy = MTFGrasp(num_top=2, relay="client", min_nodes=N)
-
-    # Execute
-    run(strategy, grid_for(relay=False))
-
-    # Assert: every top-level robot fails and its group trains from the global model, aggregated
-    # on the server; the run still completes
-    outcome = strategy.history[0]
-    assert all(g.aggregated_by == "server" for g in outcome.groups)
-    assert outcome.num_updates == N - 2
-
-
 def test_low_level_failure_is_left_out_and_recorded():
     # Prepare
     grid = grid_for(extra={4: {"fail-on": "always"}})
@@ -331,3 +319,26 @@ def test_constructor_is_keyword_only():
     # Execute / Assert
     with pytest.raises(TypeError):
         MTFGrasp(2)  # type: ignore[misc]
+
+
+def test_start_logs_round_evaluations_and_the_final_summary_as_flower_does(caplog):
+    # Prepare
+    strategy = MTFGrasp(num_top=2, min_nodes=N, fraction_evaluate=1.0)
+
+    def evaluate_fn(server_round, arrays):
+        return MetricRecord({"accuracy": 0.5 + server_round / 10})
+
+    # Execute
+    with caplog.at_level(logging.INFO):
+        strategy.start(grid_for(), toy_app.initial_arrays(), num_rounds=2, timeout=30, evaluate_fn=evaluate_fn)
+
+    # Assert: the lines of flwr.serverapp.strategy.Strategy.start, in its order
+    lines = [r.getMessage() for r in caplog.records]
+    assert "\t├── Number of rounds: 2" in lines
+    assert lines.count("Global evaluation") == 2
+    assert "\t└──> MetricRecord: {'accuracy': 0.7}" in lines
+    assert sum(line.startswith("\t└──> Aggregated MetricRecord: {'num-groups': 2") for line in lines) == 2
+    assert sum(line.startswith("\t└──> Aggregated MetricRecord: {'accuracy'") for line in lines) == 2
+    final = lines.index("Final results:")
+    assert lines[final - 2].startswith("Strategy execution finished in ")
+    assert "\tServerApp-side Evaluate Metrics:" in lines[final:]
