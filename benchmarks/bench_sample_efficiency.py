@@ -43,10 +43,10 @@ from flwr.common import log  # noqa: E402
 
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data
-from tests.helpers import data_spec  # noqa: E402
 from mtf_grasp_app.grasp.models import build_model, count_parameters  # noqa: E402
 from mtf_grasp_app.grasp.threads import configure_threads  # noqa: E402
 from mtf_grasp_app.grasp.training import evaluate, grasp_loss, train_local  # noqa: E402
+from tests.helpers import data_spec  # noqa: E402
 
 DEFAULT_MODELS = ("ggcnn", "grconvnet", "equivariant")
 

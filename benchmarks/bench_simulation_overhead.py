@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 from flwr.app import ArrayRecord
 
-from mtf_grasp_app.settings import load_settings
-from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.commands.flower_processes import simulate
 from mtf_grasp_app.commands.options import read_run_config_args
+from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.federation.robot import evaluate_arrays, load_robot_data, new_model, train_robot
 from mtf_grasp_app.grasp.threads import configure_threads
+from mtf_grasp_app.settings import load_settings
 from strategies.aggregation import weighted_average
 from strategies.ranking import RobotReport, rank_robots
 

@@ -16,10 +16,10 @@ Prints:
 3. the combined throughput of ``--trainers`` processes of one thread each training the default
    model side by side -- how the simulation uses 2 cores (one robot per CPU, two at a time);
 4. the estimated training compute of the paper's schedule from the measured throughput of the
-   default model and size (one trainer, and the trainers side by side): n robots, R rounds; every round each robot trains ``e_r`` epochs on
-   its share (together: ``e_r`` passes over the training set) and the top-level robots, holding
-   a share ``beta`` of it under quantity skew with ``j`` top-level robots, also train ``e_t``
-   epochs on theirs: ``R * (e_r + beta * e_t) * N_train`` images. Evaluation is not counted.
+   default model and size (one trainer, and the trainers side by side): n robots, R rounds; every round
+   each robot trains ``e_r`` epochs on its share (together: ``e_r`` passes over the training set) and
+   the top-level robots, holding a share ``beta`` of it under quantity skew with ``j`` top-level
+   robots, also train ``e_t`` epochs on theirs: ``R * (e_r + beta * e_t) * N_train`` images. Evaluation is not counted.
 """
 
 from __future__ import annotations

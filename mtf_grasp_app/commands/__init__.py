@@ -14,7 +14,8 @@ import sys
 # command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("mtf_grasp_app.commands.simulate", "run the federation in Flower's simulation engine (flwr run)"),
-    "deploy-local": ("mtf_grasp_app.commands.deploy_local", "run a real SuperLink and SuperNodes on 127.0.0.1 (flwr run)"),
+    "deploy-local": ("mtf_grasp_app.commands.deploy_local",
+                     "run a real SuperLink and SuperNodes on 127.0.0.1 (flwr run)"),
     "synth": ("mtf_grasp_app.commands.synth", "write the built-in synthetic grasp dataset"),
     "train-central": ("mtf_grasp_app.commands.train_central", "train one model on all training data"),
     "predict": ("mtf_grasp_app.commands.predict", "draw the predicted grasp on an RGB-D image"),

@@ -290,7 +290,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the grid; exit status 1 if any cell failed."""
-
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     cells = select_cells(grid_cells(args.grid, seeds), args.cells)
     profile = load_profile(args.profile)

@@ -234,8 +234,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="per-epoch learning rate: cosine decay or constant")
     parser.add_argument("--zoom", type=float, nargs=2, metavar=("LOW", "HIGH"), default=None,
                         help="random centre zoom range, e.g. 0.5 1.0")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: MTF_GRASP_THREADS or all cores)")
-    parser.add_argument("--out", type=Path, default=Path("outputs/central"), help="folder for model.pt and history.json")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: MTF_GRASP_THREADS or all cores)")
+    parser.add_argument("--out", type=Path, default=Path("outputs/central"),
+                        help="folder for model.pt and history.json")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -157,7 +157,7 @@ def _categories(
         candidates = [root / "categories.csv"]
     else:
         candidates = [root / "categories.csv", root / "z.txt"]
-    for index, path in enumerate(candidates):
+    for path in candidates:
         # An explicit file must exist; the defaults are only tried.
         if categories or path.is_file():
             return assign_categories(records, _mapping_from_file(path, dataset), source=path), str(path)

@@ -72,8 +72,10 @@ def shares(data: DataSplits, spec: PartitionSpec, num_robots: int) -> list[Robot
 
 
 def _deal(indices: np.ndarray, robots: Sequence[int], start: int, out: list[list[int]]) -> None:
-    """Split ``indices`` as evenly as possible over ``robots``; the first ``start``-rotated robots
-    get the extra samples."""
+    """Split ``indices`` as evenly as possible over ``robots``.
+
+    The robots rotated by ``start`` get the extra samples first.
+    """
     if not robots or len(indices) == 0:
         return
     k = len(robots)

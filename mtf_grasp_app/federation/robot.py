@@ -27,12 +27,12 @@ import torch
 from flwr.app import ArrayRecord
 from flwr.common import log
 
-from mtf_grasp_app.settings import RunSettings
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSpec, DataSplits, load_data
-from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.data.partitioning import PartitionSpec, class_counts, shares
+from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.grasp.training import EvalStats, TrainStats, evaluate, train_local
+from mtf_grasp_app.settings import RunSettings
 from strategies.aggregation import fednova_normaliser
 from strategies.ranking import data_distribution_score
 

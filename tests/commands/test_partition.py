@@ -7,12 +7,12 @@ import json
 import pytest
 
 from mtf_grasp_app.commands import main
+from mtf_grasp_app.commands.partition import compute_partition, format_ranking, ranking_rows, write_robot_folders
 from mtf_grasp_app.data.categories import read_categories_csv
 from mtf_grasp_app.data.loading import clear_loaded, load_data
-from tests.helpers import data_spec
-from mtf_grasp_app.settings import load_settings
-from mtf_grasp_app.commands.partition import compute_partition, format_ranking, ranking_rows, write_robot_folders
 from mtf_grasp_app.data.partitioning import format_partition_table, partition
+from mtf_grasp_app.settings import load_settings
+from tests.helpers import data_spec
 
 
 def test_ranking_rows_by_hand():

@@ -11,16 +11,21 @@ import pytest
 import torch
 
 from mtf_grasp_app.commands import main
-from mtf_grasp_app.commands.train_central import CentralSchedule, epoch_learning_rate, fixed_grasp_accuracy, train_central
+from mtf_grasp_app.commands.train_central import (
+    CentralSchedule,
+    epoch_learning_rate,
+    fixed_grasp_accuracy,
+    train_central,
+)
 from mtf_grasp_app.data import loading
-from mtf_grasp_app.grasp.checkpoint import load_model
-from mtf_grasp_app.settings import RunSettings, load_settings
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSplits
 from mtf_grasp_app.data.preprocess import PreparedArrays
+from mtf_grasp_app.grasp.checkpoint import load_model
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.grasp.training import evaluate
+from mtf_grasp_app.settings import RunSettings, load_settings
 from tests.data.test_loading import _write_cornell
 
 

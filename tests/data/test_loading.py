@@ -12,11 +12,11 @@ import pytest
 from mtf_grasp_app.data import loading
 from mtf_grasp_app.data.dataset import GraspDataset, rotate_grasps, zoom_sample
 from mtf_grasp_app.data.loading import load_data
-from tests.helpers import data_spec
 from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.metric import angle_difference
 from mtf_grasp_app.grasp.targets import render_targets
+from tests.helpers import data_spec
 
 S = 32
 
@@ -74,7 +74,7 @@ def test_rotated_sample_target_is_rendered_from_the_rotated_rectangles():
             seen_turns.add(k)
             rotated = rotate_grasps(dataset.ground_truth(i), k, S)
             np.testing.assert_array_equal(y, render_targets(rotated, S))
-            for rect, source in zip(rotated, dataset.ground_truth(i)):
+            for rect, source in zip(rotated, dataset.ground_truth(i), strict=False):
                 cx, cy = np.rint(rect.mean(axis=0)).astype(int)
                 assert x[0, cy, cx] == 1.0  # the marker moved with its rectangle
                 theta = Grasp.from_corners(source).angle + k * math.pi / 2
@@ -94,7 +94,7 @@ def test_augmentation_is_reproducible_and_varies_between_reads():
     for _ in range(5):
         second[0]
         reads_second.append(second[1][0].numpy())
-    for a, b in zip(reads_first, reads_second):
+    for a, b in zip(reads_first, reads_second, strict=False):
         np.testing.assert_array_equal(a, b)
     assert any(not np.array_equal(reads_first[0], r) for r in reads_first[1:])
     other_seed = GraspDataset(prepared, augment=True, zoom=(0.6, 1.0), seed=4)
