@@ -105,8 +105,11 @@ class GroupState:
     done: bool = False
 
     def member_updates_in_order(self) -> list[Update]:
-        """The members' updates in the group's (key) order, not arrival order: the floating-point
-        sums of an aggregate then never depend on which robot answered first (reproducible runs)."""
+        """The members' updates in the group's (key) order, not arrival order.
+
+        The floating-point sums of an aggregate then never depend on which robot answered first
+        (reproducible runs).
+        """
         return [self.member_updates[m] for m in self.members if m in self.member_updates]
 
 

@@ -1,5 +1,8 @@
-"""FedNova as a Flower strategy (Wang et al., "Tackling the Objective Inconsistency Problem in
-Heterogeneous Federated Optimization", NeurIPS 2020)."""
+"""FedNova as a Flower strategy.
+
+Wang et al., "Tackling the Objective Inconsistency Problem in Heterogeneous Federated
+Optimization", NeurIPS 2020.
+"""
 
 from __future__ import annotations
 

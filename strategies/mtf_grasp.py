@@ -393,8 +393,10 @@ class MTFGrasp(Strategy):
         first_round: int = 1,
         on_round_end: RoundEndFn | None = None,
     ) -> Result:
-        """Rank the robots (unless :meth:`rank` already ran), then run rounds ``first_round ..
-        num_rounds`` of both tiers.
+        """Rank the robots (unless :meth:`rank` already ran), then run the rounds of both tiers.
+
+        Rounds ``first_round .. num_rounds`` run, each followed by federated evaluation (a
+        ``fraction_evaluate`` share of the robots) and ``evaluate_fn`` on the server.
 
         Parameters are those of :meth:`flwr.serverapp.strategy.Strategy.start`, plus
         ``first_round`` (resume) and ``on_round_end(round, arrays, outcome, evaluation)``, called

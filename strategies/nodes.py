@@ -170,7 +170,8 @@ def query_robots(grid: Grid, node_ids: Sequence[int], timeout: float, config: Co
 def _query_protocol_error(no_handler: list[int], malformed: dict[int, str]) -> ProtocolError:
     """One error for every node whose ClientApp cannot take part in the ranking."""
     if no_handler:
-        problem = f"the ClientApp of node(s) {', '.join(map(str, no_handler))} has no {handler_decorator(QUERY)} handler"
+        nodes = ", ".join(map(str, no_handler))
+        problem = f"the ClientApp of node(s) {nodes} has no {handler_decorator(QUERY)} handler"
     else:
         problem = "; ".join(malformed[n] for n in sorted(malformed))
     nodes = no_handler or sorted(malformed)
@@ -181,8 +182,10 @@ def _query_protocol_error(no_handler: list[int], malformed: dict[int, str]) -> P
 
 def evaluate_robots(grid: Grid, keys: Mapping[int, str], timeout: float, config: ConfigRecord | None = None,
                     arrays: ArrayRecord | None = None, poll_interval: float = 0.2) -> dict[str, MetricRecord | str]:
-    """Send ``evaluate`` to the robots in ``keys`` (node id -> key); return each robot's metrics or
-    the reason it has none."""
+    """Send ``evaluate`` to the robots in ``keys`` (node id -> key).
+
+    Returns each robot's metrics, or the reason it has none.
+    """
     messages = []
     for node_id in keys:
         content = RecordDict({CONFIG_KEY: ConfigRecord(dict(config or {}))})

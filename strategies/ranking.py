@@ -323,7 +323,7 @@ def rank_robots(
         )
         for i, r in enumerate(reports)
     )
-    for i, r in enumerate(reports):
+    for r in reports:
         if r.num_examples == 0:
             log(WARNING, "Robot %s reports no training samples (DDS 0, DQS 0)", r.key)
     log(INFO, "Ranked %d robots: top-level %s", len(reports), [keys[t] for t in top])

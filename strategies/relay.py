@@ -1,17 +1,103 @@
-"""The top-level robot's side of MTF-Grasp: aggregating its group inside its ClientApp.
+"""A ClientApp's side of the strategies here: epochs from the message, and the relay's state.
 
-A ClientApp that wants to act as a relay keeps the seed it produced in ``train.top`` and its own
-continued model from ``train.group``, then answers ``train.aggregate`` with :func:`aggregate_group`.
+Every training message of this package carries its epoch count in its ConfigRecord
+(:func:`local_epochs`); a ClientApp that reads ``context.run_config`` instead silently ignores
+``top_epochs``/``low_epochs``.
+
+With ``relay="client"`` a top-level robot acts as its group's sub-server. Its ClientApp keeps the
+seed it trains in ``train.top`` (:func:`keep_seed`), continues from it in ``train.group``
+(:func:`kept_seed`, then :func:`keep_own`), and answers ``train.aggregate`` with
+:func:`aggregate_reply`, which aggregates the kept model with the members' models by
+:func:`aggregate_group`. ``context.state`` persists per node across the messages of a run, so that
+is where the models wait.
 """
 
 from __future__ import annotations
 
-from flwr.app import ArrayRecord, MetricRecord, RecordDict
+from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 
 from .aggregation import aggregate_updates, check_update
-from .protocol import NORMALISER, NUM_EXAMPLES, member_key
+from .protocol import (
+    AGGREGATION,
+    ARRAYS_KEY,
+    CONFIG_KEY,
+    EPOCHS,
+    METRICS_KEY,
+    NORMALISER,
+    NUM_EXAMPLES,
+    NUM_STEPS,
+    member_key,
+)
 
-__all__ = ["read_member_updates", "aggregate_group"]
+__all__ = ["aggregate_group", "aggregate_reply", "keep_own", "keep_seed", "kept_seed", "local_epochs",
+           "read_member_updates"]
+
+# context.state keys of the relay: the seed (train.top) and the robot's own continued model (train.group)
+SEED, OWN = "mtf-seed", "mtf-own"
+
+
+def local_epochs(message: Message) -> int:
+    """The epochs a training message asks for (``config["local-epochs"]``).
+
+    Raises
+    ------
+    ValueError
+        When the message carries no such value (it did not come from a strategy of this package,
+        or a FedAvg without a ``train_config`` naming it).
+    """
+    config = message.content.config_records.get(CONFIG_KEY)
+    if config is None or EPOCHS not in config:
+        raise ValueError(f"message {message.metadata.message_type!r} has no {EPOCHS!r} in its {CONFIG_KEY!r} "
+                         "ConfigRecord")
+    return int(config[EPOCHS])
+
+
+def _normaliser(metrics: MetricRecord) -> float:
+    """A training reply's FedNova normaliser, with the fallbacks the server uses (num-steps, then 1)."""
+    return float(metrics.get(NORMALISER, metrics.get(NUM_STEPS, 1)))
+
+
+def _keep(context: Context, name: str, arrays: ArrayRecord, metrics: MetricRecord) -> None:
+    context.state[name] = arrays
+    context.state[name + "-metrics"] = metrics
+
+
+def _kept(context: Context, name: str, handler: str) -> tuple[ArrayRecord, MetricRecord]:
+    if name not in context.state:
+        raise RuntimeError(f"nothing kept for {handler}: the relay handlers must run in order "
+                           "(train.top keep_seed, train.group keep_own, train.aggregate)")
+    arrays, metrics = context.state[name], context.state[name + "-metrics"]
+    assert isinstance(arrays, ArrayRecord) and isinstance(metrics, MetricRecord)
+    return arrays, metrics
+
+
+def keep_seed(context: Context, arrays: ArrayRecord, metrics: MetricRecord) -> None:
+    """In ``train.top``: keep the model just trained (and its reply metrics) as the group's seed."""
+    _keep(context, SEED, arrays, metrics)
+
+
+def kept_seed(context: Context) -> ArrayRecord:
+    """In ``train.group``: the seed to continue from (``train.group`` carries no model)."""
+    return _kept(context, SEED, "train.group")[0]
+
+
+def keep_own(context: Context, arrays: ArrayRecord, metrics: MetricRecord) -> None:
+    """In ``train.group``: keep the robot's own continued model until ``train.aggregate``."""
+    _keep(context, OWN, arrays, metrics)
+
+
+def aggregate_reply(message: Message, context: Context) -> Message:
+    """In ``train.aggregate``: the reply with the group model of the kept models and the members'.
+
+    The group model also becomes the seed of a next inner round, if the strategy runs one.
+    """
+    seed, seed_metrics = _kept(context, SEED, "train.aggregate")
+    own, own_metrics = _kept(context, OWN, "train.aggregate")
+    group, metrics = aggregate_group(message.content, seed, own, int(own_metrics[NUM_EXAMPLES]),
+                                     _normaliser(own_metrics), _normaliser(seed_metrics),
+                                     str(message.content[CONFIG_KEY][AGGREGATION]))
+    keep_seed(context, group, MetricRecord({NORMALISER: float(metrics[NORMALISER])}))
+    return Message(RecordDict({ARRAYS_KEY: group, METRICS_KEY: metrics}), reply_to=message)
 
 
 def read_member_updates(content: RecordDict) -> list[tuple[ArrayRecord, int, float]]:

@@ -11,7 +11,7 @@ from flwr.app import ArrayRecord, Message, MetricRecord
 from flwr.common import log
 
 from .aggregation import check_update
-from .protocol import NUM_EXAMPLES, NUM_STEPS, NORMALISER
+from .protocol import NORMALISER, NUM_EXAMPLES, NUM_STEPS
 
 __all__ = ["Update", "Rejection", "error_reason", "missing_handler", "screen_train_replies", "update_from_reply"]
 

@@ -113,4 +113,4 @@ class ScreenedFedAvg(ScreenedRounds, FedAvg):
 
 
 class ScreenedFedNova(ScreenedRounds, FedNova):
-    """This package's FedNova with :class:`ScreenedRounds`."""
+    """FedNova of :mod:`strategies.fednova` with :class:`ScreenedRounds`."""

@@ -69,7 +69,7 @@ def _reports(sizes, dds, attributes=None):
     return [
         RobotReport(node_id=1000 + i, key=str(i), num_examples=n, dds=d,
                     attributes=(attributes[i] if attributes else {}))
-        for i, (n, d) in enumerate(zip(sizes, dds))
+        for i, (n, d) in enumerate(zip(sizes, dds, strict=True))
     ]
 
 
