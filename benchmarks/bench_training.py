@@ -4,12 +4,15 @@ Usage (from the repository root, nothing else running)::
 
     python benchmarks/bench_training.py                # all models, sizes 96 and 224, 1 and 2 threads
     python benchmarks/bench_training.py --models ggcnn-lite --sizes 96 --threads 2 --skip-data
+    python benchmarks/bench_training.py --device cuda --threads 1 --skip-data --trainers 0   # on a GPU
 
 Prints:
 
 1. training throughput (images/s of forward + backward + Adam step at batch 8, random inputs and
    target maps of the real shapes) for every model in ``MODEL_NAMES``, per input size and thread
-   count, the best of a few timed windows;
+   count, the best of a few timed windows, on ``--device`` (run-config spelling: ``auto``, ``cpu``,
+   ``cuda``, ``cuda:N``; on a GPU the batches live on it and every window ends with a
+   synchronisation, so the rate is the GPU's, not the launch queue's);
 2. the time of a first (cold cache: decode, crop, resize, write) and a second (cached) preparation
    of the synthetic set, in a temporary cache folder (the synthetic images themselves are
    generated into the normal cache once, if absent, and that time is printed too);
@@ -36,14 +39,18 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from mtf_grasp_app.grasp.devices import resolve_device  # noqa: E402
 from mtf_grasp_app.grasp.models import MODEL_NAMES, build_model  # noqa: E402
 from mtf_grasp_app.grasp.training import grasp_loss  # noqa: E402
 
 
 def training_throughput(
-    model_name: str, size: int, batch_size: int, min_seconds: float, repeats: int = 3, seed: int = 0
+    model_name: str, size: int, batch_size: int, min_seconds: float, repeats: int = 3, seed: int = 0,
+    device: torch.device | None = None,
 ) -> tuple[float, float]:
     """Images per second of training steps (forward, backward, Adam step) at ``batch_size``.
+
+    On ``device`` (default the CPU): model, optimiser state and batches all live there.
 
     Returns
     -------
@@ -53,20 +60,23 @@ def training_throughput(
         this process's CPU time, times the thread count -- what the threads would reach on cores of
         their own (waiting threads' spinning counts as work, so it errs low with several threads).
     """
+    device = torch.device("cpu") if device is None else device
     torch.manual_seed(seed)
-    model = build_model(model_name)
+    model = build_model(model_name).to(device)
     model.train()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    x = torch.randn(batch_size, 4, size, size)
-    y = torch.rand(batch_size, 4, size, size)
+    x = torch.randn(batch_size, 4, size, size).to(device)
+    y = torch.rand(batch_size, 4, size, size).to(device)
+    synchronise = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
     def step() -> None:
         optimizer.zero_grad(set_to_none=True)
         grasp_loss(model(x), y).backward()
         optimizer.step()
 
-    for _ in range(2):  # warm-up: allocator, oneDNN primitive caches
+    for _ in range(2):  # warm-up: allocator, oneDNN primitive caches, cuDNN autotuning
         step()
+    synchronise()
     best = 0.0
     total_steps = 0
     cpu_started = time.process_time()
@@ -76,6 +86,9 @@ def training_throughput(
         while True:
             step()
             steps += 1
+            if device.type == "cuda" and steps % 10:
+                continue  # queue ten steps between synchronisations, as training does
+            synchronise()
             elapsed = time.perf_counter() - started
             if elapsed >= min_seconds and steps >= 3:
                 break
@@ -150,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--min-seconds", type=float, default=2.0, help="duration of one timed window")
     parser.add_argument("--repeats", type=int, default=3, help="timed windows per measurement (best is kept)")
     parser.add_argument("--skip-data", action="store_true", help="skip the data-loading measurement")
+    parser.add_argument("--device", default="cpu",
+                        help="where the throughput is measured: auto, cpu, cuda or cuda:N (default cpu)")
     parser.add_argument("--default-model", default="ggcnn-lite")
     parser.add_argument("--default-size", type=int, default=96)
     parser.add_argument("--default-threads", type=int, default=2)
@@ -164,8 +179,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--images", type=int, default=885)
     parser.add_argument("--test-fraction", type=float, default=0.1)
     args = parser.parse_args(argv)
+    try:
+        device = resolve_device(args.device)
+    except ValueError as error:
+        parser.error(f"--device: {error}")
 
-    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs visible, batch {args.batch_size}")
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs visible, batch {args.batch_size}, "
+          f"device {device} ({where})")
     print(f"{'model':<12} {'size':>4} {'threads':>7} {'images/s':>9} {'(CPU time)':>10}")
     measured: dict[tuple[str, int, int], float] = {}
     cpu_rates: dict[tuple[str, int, int], float] = {}
@@ -174,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.models:
             for size in args.sizes:
                 try:
-                    rate = training_throughput(name, size, args.batch_size, args.min_seconds, args.repeats)
+                    rate = training_throughput(name, size, args.batch_size, args.min_seconds, args.repeats,
+                                               device=device)
                 except (ValueError, RuntimeError, ImportError) as error:
                     print(f"{name:<12} {size:>4} {threads:>7} {'n/a':>9}  ({error})")
                     continue

@@ -31,7 +31,15 @@ from flwr.common import log
 from mtf_grasp_app.settings import RunSettings, load_settings
 from mtf_grasp_app.federation.faults import fault_for
 from mtf_grasp_app.federation.logs import use_flower_console
-from mtf_grasp_app.federation.robot import Phase, RobotData, RobotUpdate, evaluate_arrays, load_robot_data, train_robot
+from mtf_grasp_app.federation.robot import (
+    Phase,
+    RobotData,
+    RobotUpdate,
+    evaluate_arrays,
+    load_robot_data,
+    select_device,
+    train_robot,
+)
 from mtf_grasp_app.grasp.threads import configure_threads
 from strategies.protocol import (
     AGGREGATION,
@@ -111,7 +119,8 @@ def _train(message: Message, context: Context, action: str, start: ArrayRecord,
     settings, robot = _robot(context)
     nan = _inject(settings, robot, message, action)
     epochs = int(_config(message)[EPOCHS])
-    update = train_robot(settings, robot, start, epochs, _round(message), phase)
+    update = train_robot(settings, robot, start, epochs, _round(message), phase,
+                         select_device(settings, context.node_config))
     context.state[LOCAL] = update.arrays
     log(logging.INFO, "Robot %d %s round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.partition_id, action,
         _round(message), epochs, update.stats.num_steps, update.stats.loss, update.stats.seconds)
@@ -123,6 +132,7 @@ def query(message: Message, context: Context) -> Message:
     """Report DDS and |D^r| (never the class histogram), and the robot's stable key."""
     settings, robot = _robot(context)
     _inject(settings, robot, message, "query")
+    select_device(settings, context.node_config)  # a device this robot lacks fails the ranking, before training
     metrics = MetricRecord({NUM_EXAMPLES: robot.num_examples, DDS: robot.dds})
     if robot.partition_id >= 0:
         metrics["partition-id"] = robot.partition_id
@@ -197,6 +207,6 @@ def evaluate(message: Message, context: Context) -> Message:
         arrays = context.state[LOCAL]
     else:
         arrays = message.content[ARRAYS_KEY]
-    stats = evaluate_arrays(settings, arrays, robot.test)
+    stats = evaluate_arrays(settings, arrays, robot.test, select_device(settings, context.node_config))
     metrics = MetricRecord({"accuracy": stats.accuracy, "loss": stats.loss, NUM_EXAMPLES: stats.num_examples})
     return Message(RecordDict({METRICS_KEY: metrics}), reply_to=message)

@@ -16,6 +16,7 @@ from pathlib import Path
 from mtf_grasp_app.data.loading import DATASETS, DataSpec
 from mtf_grasp_app.data.partitioning import PARTITIONINGS, PartitionSpec
 from mtf_grasp_app.data.splits import SPLITS
+from mtf_grasp_app.grasp.devices import check_device_name
 from mtf_grasp_app.grasp.models import MODEL_NAMES
 from mtf_grasp_app.grasp.optim import OPTIMIZERS
 from strategies.mtf_grasp import RELAYS
@@ -84,6 +85,7 @@ class RunSettings:
     momentum: float = 0.0
     augment: bool = True
     seed: int = 0
+    device: str = "auto"
     output_dir: str = "outputs"
     run_name: str = ""
     resume_from: str = ""
@@ -185,6 +187,10 @@ def _check(s: RunSettings) -> None:
     if s.image_size % 8:
         # every model maps a multiple of 8 back to its own size (the equivariant one pads inside)
         raise ConfigError("image-size", f"must be a multiple of 8, got {s.image_size}")
+    try:
+        check_device_name(s.device)  # whether this machine has it is checked where a model runs
+    except ValueError as err:
+        raise ConfigError("device", str(err)) from None
     if s.grouping == "attribute" and not s.group_attribute:
         raise ConfigError("group-attribute", "grouping 'attribute' needs a node attribute name")
     for key in ("node_timeout", "phase_timeout"):

@@ -279,8 +279,13 @@ def run_status(env: Mapping[str, str], run_id: int, connection: str = CONNECTION
 
 
 def simulate(run_config: Mapping[str, object], num_robots: int = 7,
-             cpus_per_robot: int = 1, work_dir: Path | None = None) -> tuple[str, Path]:
-    """Run the app once in Flower's simulation engine; return the final status and the log folder."""
+             cpus_per_robot: int = 1, work_dir: Path | None = None, gpus_per_robot: float = 0.0) -> tuple[str, Path]:
+    """Run the app once in Flower's simulation engine; return the final status and the log folder.
+
+    ``gpus_per_robot`` is Flower's ``client-resources-num-gpus``: the share of a GPU each ClientApp
+    actor reserves (0.5 lets two robots share one GPU). With 0, Ray hides every GPU from the
+    actors, so ``device = "auto"`` trains on the CPU and ``"cuda"`` is refused.
+    """
     work_dir = Path(work_dir or tempfile.mkdtemp(prefix="mtf-grasp-sim-"))
     home = work_dir / "flwr-home"
     env = flower_env(home)
@@ -288,7 +293,9 @@ def simulate(run_config: Mapping[str, object], num_robots: int = 7,
     write_connection(home, f"127.0.0.1:{port}")
     with FlowerProcesses(env, work_dir) as processes:
         processes.superlink(port, simulation=True)
-        federation = {"num-supernodes": num_robots, "client-resources-num-cpus": cpus_per_robot}
+        federation: dict[str, object] = {"num-supernodes": num_robots, "client-resources-num-cpus": cpus_per_robot}
+        if gpus_per_robot:
+            federation["client-resources-num-gpus"] = float(gpus_per_robot)
         run_id, status = flwr_run(env, run_config=dict(run_config), federation_config=federation,
                                   log_path=work_dir / "flwr-run.log")
     log(logging.INFO, "Run %d ended %s (logs in %s)", run_id, status, work_dir)

@@ -15,6 +15,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-robots", type=int, default=7, help="simulated SuperNodes (default 7)")
     parser.add_argument("--cpus-per-robot", type=int, default=1,
                         help="CPUs per ClientApp actor (default 1: two robots train at once on 2 cores)")
+    parser.add_argument("--gpus-per-robot", type=float, default=0.0, metavar="SHARE",
+                        help="GPU share per ClientApp actor (Flower's client-resources-num-gpus; 0.5: two robots "
+                             "share a GPU; default 0: no GPU, device auto trains on the CPU)")
     parser.add_argument("--work-dir", type=Path, default=None, help="folder for Flower's home and logs")
 
 
@@ -22,6 +25,8 @@ def run(args: argparse.Namespace) -> int:
     """Run and report; exit status 1 unless the run finished completed."""
     values = read_run_config_args(args.run_config)
     values.setdefault("min-robots", args.num_robots)
-    status, work_dir = simulate(values, args.num_robots, args.cpus_per_robot, args.work_dir)
+    if args.gpus_per_robot < 0:
+        raise SystemExit("--gpus-per-robot must be >= 0")
+    status, work_dir = simulate(values, args.num_robots, args.cpus_per_robot, args.work_dir, args.gpus_per_robot)
     print(f"run status: {status} (Flower logs: {work_dir})")
     return 0 if status == "finished:completed" else 1

@@ -10,6 +10,9 @@ A robot finds its data from its node config:
 * ``data-dir`` (deployment, each robot's own disk, e.g. a folder written by
   ``mtf-grasp partition --out``): the robot trains on that folder's training split and evaluates
   on its held-out split. ``dataset`` and ``categories`` may be set per node too.
+
+A robot trains on the device its node config's ``device`` names, else the run config's
+(:func:`select_device`; ``auto`` = CUDA when this robot has it).
 """
 
 from __future__ import annotations
@@ -30,14 +33,15 @@ from flwr.common import log
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSpec, DataSplits, load_data
 from mtf_grasp_app.data.partitioning import PartitionSpec, class_counts, shares
+from mtf_grasp_app.grasp.devices import resolve_device
 from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.grasp.training import EvalStats, TrainStats, evaluate, train_local
-from mtf_grasp_app.settings import RunSettings
+from mtf_grasp_app.settings import ConfigError, RunSettings
 from strategies.aggregation import fednova_normaliser
 from strategies.ranking import data_distribution_score
 
 __all__ = ["Phase", "RobotData", "load_robot_data", "derive_seed", "new_model", "model_from_arrays",
-           "train_robot", "RobotUpdate", "evaluate_arrays"]
+           "train_robot", "RobotUpdate", "evaluate_arrays", "select_device"]
 
 class Phase(enum.StrEnum):
     """What a training seed is for: a top-level robot's e_t epochs, any robot's own epochs, init."""
@@ -137,17 +141,41 @@ def _robot_data(spec: DataSpec, partition_spec: PartitionSpec | None, partition_
     return robot_data
 
 
+def select_device(settings: RunSettings, node_config: Mapping[str, object] | None = None) -> torch.device:
+    """The device models run on in this process: node config ``device``, else the run config's.
+
+    A robot passes its node config; the server, which has none, the run config alone.
+
+    Raises
+    ------
+    ConfigError
+        The run config's ``device`` does not exist on this robot (e.g. ``cuda`` without a GPU).
+    ValueError
+        The node config's ``device`` is misspelt or does not exist here; the message names it.
+    """
+    if node_config and "device" in node_config:
+        try:
+            return resolve_device(str(node_config["device"]))
+        except ValueError as err:
+            raise ValueError(f"node config 'device': {err}") from None
+    try:
+        return resolve_device(settings.device)
+    except ValueError as err:
+        raise ConfigError("device", str(err)) from None
+
+
 def new_model(settings: RunSettings, seed: int | None = None) -> torch.nn.Module:
     """A freshly initialised model of the configured kind (seeded)."""
     torch.manual_seed(settings.seed if seed is None else seed)
     return build_model(settings.model)
 
 
-def model_from_arrays(settings: RunSettings, arrays: ArrayRecord) -> torch.nn.Module:
-    """Build the configured model and load ``arrays`` into it (strictly)."""
+def model_from_arrays(settings: RunSettings, arrays: ArrayRecord,
+                      device: torch.device | None = None) -> torch.nn.Module:
+    """Build the configured model, load ``arrays`` into it (strictly), move it to ``device``."""
     model = build_model(settings.model)
     model.load_state_dict(arrays.to_torch_state_dict(), strict=True)
-    return model
+    return model if device is None else model.to(device)
 
 
 @dataclass(frozen=True)
@@ -160,22 +188,23 @@ class RobotUpdate:
 
 
 def train_robot(settings: RunSettings, robot: RobotData, arrays: ArrayRecord, epochs: int,
-                server_round: int, phase: Phase) -> RobotUpdate:
-    """Train ``epochs`` epochs from ``arrays`` on the robot's data."""
-    model = model_from_arrays(settings, arrays)
+                server_round: int, phase: Phase, device: torch.device | None = None) -> RobotUpdate:
+    """Train ``epochs`` epochs from ``arrays`` on the robot's data, on ``device`` (None: the CPU)."""
+    model = model_from_arrays(settings, arrays, device)
     seed = derive_seed(settings.seed, server_round, robot.seed_id, phase)
     # Anything drawing from torch's global generator (e.g. dropout) draws from this robot's seed,
     # not from whatever robots the same process served before (simulated robots share actors).
     torch.manual_seed(seed)
     stats = train_local(model, robot.train_set(settings, seed), epochs=epochs,
                         batch_size=settings.batch_size, lr=settings.lr, seed=seed,
-                        optimizer=settings.optimizer, momentum=settings.momentum)
+                        optimizer=settings.optimizer, momentum=settings.momentum, device=device)
     momentum = settings.momentum if settings.optimizer == "sgd" else 0.0
     normaliser = fednova_normaliser(stats.num_steps, momentum=momentum)
     return RobotUpdate(ArrayRecord(model.state_dict()), stats, normaliser)
 
 
-def evaluate_arrays(settings: RunSettings, arrays: ArrayRecord, dataset: GraspDataset) -> EvalStats:
-    """Grasp accuracy (rectangle metric) and loss of ``arrays`` on ``dataset``."""
-    return evaluate(model_from_arrays(settings, arrays), dataset, batch_size=32)
+def evaluate_arrays(settings: RunSettings, arrays: ArrayRecord, dataset: GraspDataset,
+                    device: torch.device | None = None) -> EvalStats:
+    """Grasp accuracy (rectangle metric) and loss of ``arrays`` on ``dataset``, on ``device``."""
+    return evaluate(model_from_arrays(settings, arrays, device), dataset, batch_size=32)
 

@@ -19,7 +19,7 @@ from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import load_data
 from mtf_grasp_app.federation.faults import parse_faults
 from mtf_grasp_app.federation.results import RunRecorder
-from mtf_grasp_app.federation.robot import evaluate_arrays
+from mtf_grasp_app.federation.robot import evaluate_arrays, select_device
 from mtf_grasp_app.settings import ConfigError, RunSettings
 from strategies.errors import NotEnoughUpdates
 from strategies.mtf_grasp import MTFGrasp
@@ -53,8 +53,9 @@ def server_test_set(settings: RunSettings) -> GraspDataset | None:
 def preflight(settings: RunSettings, grid: MeteredGrid) -> tuple[GraspDataset | None, list[RobotReport]]:
     """Everything that can stop the run before training, in the order it is cheapest to find.
 
-    The fault drill's syntax, the server's test set, enough robots connected, ``num-top`` against
-    them, and their answers to the ranking query (DDS and sample counts).
+    The fault drill's syntax, the server's device (when it evaluates), the server's test set,
+    enough robots connected, ``num-top`` against them, and their answers to the ranking query (DDS
+    and sample counts; a robot whose ``device`` it lacks answers with that error).
 
     Returns
     -------
@@ -72,6 +73,8 @@ def preflight(settings: RunSettings, grid: MeteredGrid) -> tuple[GraspDataset | 
     """
     if settings.inject_fault:
         parse_faults(settings.inject_fault)  # a malformed drill stops the run here, not in every robot
+    if settings.evaluation == "server":
+        select_device(settings)  # e.g. device = "cuda" on a server without one: ConfigError naming 'device'
     test_set = server_test_set(settings) if settings.evaluation == "server" else None
     node_ids = wait_for_nodes(grid, settings.min_robots, settings.node_timeout)
     settings.check_num_robots(len(node_ids))  # before the robots load their data
@@ -117,6 +120,7 @@ class ServerRun:
     def __init__(self, settings: RunSettings, grid: MeteredGrid, recorder: RunRecorder,
                  test_set: GraspDataset | None) -> None:
         self.settings, self.grid, self.recorder, self.test_set = settings, grid, recorder, test_set
+        self.device = select_device(settings) if test_set is not None else None
         self.round_started = time.monotonic()
         self.bytes_at_round_start = 0
         self.keys: dict[int, str] = {}
@@ -125,7 +129,7 @@ class ServerRun:
         """Server-side evaluation of the global model on the held-out test set."""
         if self.test_set is None:
             return None
-        stats = evaluate_arrays(self.settings, arrays, self.test_set)
+        stats = evaluate_arrays(self.settings, arrays, self.test_set, self.device)
         return MetricRecord({"accuracy": stats.accuracy, "loss": stats.loss})
 
     def federated_evaluate(self, arrays: ArrayRecord) -> MetricRecord | None:

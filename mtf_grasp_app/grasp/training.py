@@ -4,8 +4,12 @@
   many optimiser steps it took (FedNova's ``τ``);
 * :func:`evaluate` scores a model with the rectangle metric.
 
-(How many threads a trainer uses is :mod:`mtf_grasp_app.grasp.threads`' business, which optimisers
-exist :mod:`mtf_grasp_app.grasp.optim`'s.)
+Both run on the device their ``device`` argument names (the model is moved there first), else on
+the one the model's parameters live on; batches follow the model (pinned host memory and
+asynchronous copies for CUDA, :func:`mtf_grasp_app.grasp.devices.loader_options`), and the
+optimiser, created after the move, keeps its state there too. (Which device a setting means is
+:mod:`mtf_grasp_app.grasp.devices`' business, how many threads a trainer uses
+:mod:`mtf_grasp_app.grasp.threads`', which optimisers exist :mod:`mtf_grasp_app.grasp.optim`'s.)
 
 Datasets yield ``(x, y)``: input ``(4, S, S)`` and target maps ``(4, S, S)`` float32 tensors. For
 evaluation the dataset also exposes ``ground_truth(i) -> np.ndarray (k, 4, 2)``, the positive
@@ -27,6 +31,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from mtf_grasp_app.grasp.decode import decode_grasps
+from mtf_grasp_app.grasp.devices import loader_options
 from mtf_grasp_app.grasp.metric import is_grasp_success
 from mtf_grasp_app.grasp.optim import make_optimizer
 
@@ -128,6 +133,13 @@ def _model_device(model: nn.Module) -> torch.device:
         return torch.device("cpu")
 
 
+def _place(model: nn.Module, device: torch.device | str | None) -> torch.device:
+    """Move ``model`` to ``device`` (None: leave it where it is); return where it now lives."""
+    if device is not None:
+        model.to(device)
+    return _model_device(model)
+
+
 def train_local(
     model: nn.Module,
     dataset: Dataset,
@@ -138,13 +150,14 @@ def train_local(
     optimizer: str = "adam",
     momentum: float = 0.0,
     weight_decay: float = 0.0,
+    device: torch.device | str | None = None,
 ) -> TrainStats:
     """Train ``model`` in place for ``epochs`` epochs over ``dataset`` with a fresh optimiser.
 
     Parameters
     ----------
     model : nn.Module
-        Trained in place on the device its parameters live on.
+        Trained in place, on ``device`` or else on the device its parameters live on.
     dataset : Dataset
         Items ``(x, y)``, each ``(4, S, S)`` float32.
     epochs : int
@@ -162,6 +175,9 @@ def train_local(
         SGD momentum ρ in ``[0, 1)``; ignored (with a warning) by Adam.
     weight_decay : float
         L2 penalty passed to the optimiser.
+    device : torch.device or str, optional
+        Where to train (a resolved device, see :func:`mtf_grasp_app.grasp.devices.resolve_device`);
+        the model is moved there and stays there. None trains where the model is.
 
     Returns
     -------
@@ -171,7 +187,9 @@ def train_local(
     num_examples = len(dataset)
     if num_examples == 0:
         raise ValueError("train_local got an empty dataset")
-    # created before the early return so a bad optimiser name fails even for epochs=0
+    placed = _place(model, device)
+    # created after the move (its state lives beside the parameters) and before the early return
+    # so a bad optimiser name fails even for epochs=0
     opt = make_optimizer(model, optimizer, lr, momentum, weight_decay)
 
     start = time.perf_counter()
@@ -180,12 +198,13 @@ def train_local(
 
     generator = torch.Generator().manual_seed(int(seed))
     loader = DataLoader(
-        dataset, batch_size=batch_size, shuffle=True, generator=generator, num_workers=0, drop_last=False
+        dataset, batch_size=batch_size, shuffle=True, generator=generator, num_workers=0, drop_last=False,
+        **loader_options(placed),
     )
     was_training = model.training
     model.train()
     try:
-        num_steps, mean_loss = _run_epochs(model, loader, opt, epochs)
+        num_steps, mean_loss = _run_epochs(model, loader, opt, epochs, placed)
     finally:
         model.train(was_training)
     if not math.isfinite(mean_loss):
@@ -209,12 +228,15 @@ def _check_training_arguments(
 
 
 def _run_epochs(
-    model: nn.Module, loader: DataLoader, opt: torch.optim.Optimizer, epochs: int
+    model: nn.Module, loader: DataLoader, opt: torch.optim.Optimizer, epochs: int, device: torch.device
 ) -> tuple[int, float]:
-    """Optimiser steps over ``epochs`` passes of ``loader``: the step count and the mean loss per example."""
-    device = _model_device(model)
+    """Optimiser steps over ``epochs`` passes of ``loader``: the step count and the mean loss per example.
+
+    The loss is summed on the device in float64 (the same arithmetic as summing Python floats), so
+    a GPU is not made to wait for the host after every step.
+    """
     num_steps = 0
-    loss_sum = 0.0
+    loss_sum = torch.zeros((), dtype=torch.float64, device=device)
     seen = 0
     for _ in range(epochs):
         for x, y in loader:
@@ -225,13 +247,14 @@ def _run_epochs(
             loss.backward()
             opt.step()
             num_steps += 1
-            loss_sum += float(loss.detach()) * len(x)
+            loss_sum += loss.detach().double() * len(x)
             seen += len(x)
-    return num_steps, loss_sum / seen
+    return num_steps, float(loss_sum) / seen
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, dataset: GroundTruthDataset, batch_size: int = 32) -> EvalStats:
+def evaluate(model: nn.Module, dataset: GroundTruthDataset, batch_size: int = 32,
+             device: torch.device | str | None = None) -> EvalStats:
     """Mean loss and rectangle-metric accuracy of ``model``'s top-1 grasp on every image.
 
     The dataset is read in order, as given: pass a dataset without augmentation.
@@ -244,6 +267,8 @@ def evaluate(model: nn.Module, dataset: GroundTruthDataset, batch_size: int = 32
         Items ``(x, y)`` plus ``ground_truth(i) -> (k, 4, 2)`` rectangles in input pixels.
     batch_size : int
         Images per forward pass.
+    device : torch.device or str, optional
+        Where to evaluate; the model is moved there (None: where it is).
 
     Returns
     -------
@@ -256,8 +281,8 @@ def evaluate(model: nn.Module, dataset: GroundTruthDataset, batch_size: int = 32
         raise ValueError("evaluate got an empty dataset")
     if not callable(getattr(dataset, "ground_truth", None)):
         raise ValueError(f"{type(dataset).__name__} has no ground_truth(i) method, needed for the metric")
-    device = _model_device(model)
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+    placed = _place(model, device)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0, **loader_options(placed))
     was_training = model.training
     model.eval()
     loss_sum = 0.0
@@ -266,8 +291,8 @@ def evaluate(model: nn.Module, dataset: GroundTruthDataset, batch_size: int = 32
     index = 0
     try:
         for x, y in loader:
-            pred = model(x.to(device))
-            loss_sum += float(grasp_loss(pred, y.to(device))) * len(x)
+            pred = model(x.to(placed, non_blocking=True))
+            loss_sum += float(grasp_loss(pred, y.to(placed, non_blocking=True))) * len(x)
             for maps in pred.float().cpu().numpy():
                 success = _top_grasp_succeeds(maps, dataset.ground_truth(index))
                 if success is None:
