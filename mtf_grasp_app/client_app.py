@@ -7,7 +7,9 @@ Handlers (message types of :mod:`strategies.protocol`):
 * ``train.top``       a top-level robot's ``e_t`` epochs on the global model, kept as seed;
 * ``train.group``     its ``e_r`` epochs continuing from the kept seed (no model download);
 * ``train.aggregate`` its group aggregation (FedAvg or FedNova) as the group's sub-server;
-* ``evaluate``        accuracy of the sent model, or of the robot's last local model.
+* ``evaluate``        accuracy of the sent model, or of the robot's last local model;
+* ``evaluate.final``  the final global model, saved on the robot for ``mtf-grasp predict``
+                      (:mod:`mtf_grasp_app.federation.delivery`).
 
 Per-node state lives in ``context.state`` (simulated robots share processes).
 """
@@ -29,6 +31,7 @@ from flwr.clientapp import ClientApp
 from flwr.common import log
 
 from mtf_grasp_app.settings import RunSettings, load_settings
+from mtf_grasp_app.federation.delivery import FINAL_MODEL, receive_final_model
 from mtf_grasp_app.federation.faults import fault_for
 from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.federation.robot import (
@@ -133,6 +136,7 @@ def query(message: Message, context: Context) -> Message:
     settings, robot = _robot(context)
     _inject(settings, robot, message, "query")
     select_device(settings, context.node_config)  # a device this robot lacks fails the ranking, before training
+    select_device(settings, context.node_config)  # a device this robot lacks fails the ranking, before training
     metrics = MetricRecord({NUM_EXAMPLES: robot.num_examples, DDS: robot.dds})
     if robot.partition_id >= 0:
         metrics["partition-id"] = robot.partition_id
@@ -210,3 +214,16 @@ def evaluate(message: Message, context: Context) -> Message:
     stats = evaluate_arrays(settings, arrays, robot.test, select_device(settings, context.node_config))
     metrics = MetricRecord({"accuracy": stats.accuracy, "loss": stats.loss, NUM_EXAMPLES: stats.num_examples})
     return Message(RecordDict({METRICS_KEY: metrics}), reply_to=message)
+
+
+@app.evaluate("final")
+def final_model(message: Message, context: Context) -> Message:
+    """Save the final global model on this robot and answer where, with the digest of the saved file."""
+    settings = load_settings(context.run_config, check_paths=False)
+    partition_id = context.node_config.get("partition-id")
+    if settings.inject_fault and isinstance(partition_id, int):  # no data load: delivery needs none
+        fault = fault_for(settings.inject_fault, partition_id, _round(message), FINAL_MODEL)
+        if fault is not None:
+            fault.before_reply()
+    receipt = receive_final_model(message, settings, context.node_config, context.node_id)
+    return Message(receipt, reply_to=message)

@@ -15,6 +15,7 @@ from flwr.app import ArrayRecord, Context
 from flwr.common import log
 from flwr.serverapp import Grid, ServerApp
 
+from mtf_grasp_app.federation.delivery import deliver_final_model
 from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.federation.results import RunRecorder, load_checkpoint, run_directory
 from mtf_grasp_app.federation.robot import new_model
@@ -64,5 +65,6 @@ def main(grid: Grid, context: Context) -> None:
         raise
     recorder.save_model(final_arrays)
     final = final_evaluation(run, final_arrays)
+    final.update(deliver_final_model(run.grid, run.keys, final_arrays, run_dir.name, settings))
     recorder.finish(final)
     log(logging.INFO, "Final accuracy %.4f; results in %s", final["accuracy"], recorder.results_path)

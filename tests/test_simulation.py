@@ -31,5 +31,10 @@ def test_mtf_grasp_simulation_completes_and_records(tiny_synthetic, tmp_path):
     assert tiers.count("top") == 2 and len(tiers) == 7
     assert set(results["final"]["per-robot-accuracy"]) == {str(i) for i in range(7)}
     assert (tmp_path / "sim" / "model.pt").is_file()
+    # every robot holds the final model, saved in the run's folder (the robots share this disk)
+    assert results["final"]["delivered"] == {str(i): str(tmp_path / "sim" / "robots" / str(i) / "model.pt")
+                                             for i in range(7)}
+    assert results["final"]["delivery-failures"] == {}
+    assert all((tmp_path / "sim" / "robots" / str(i) / "model.pt").is_file() for i in range(7))
     # nothing this run started is left: every process carrying its FLWR_HOME has ended
     assert processes_of(tmp_path / "flower" / "flwr-home") == []

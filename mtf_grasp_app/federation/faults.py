@@ -6,7 +6,8 @@ Run config ``inject-fault`` holds comma-separated clauses ``ROBOT:ROUND:KIND[:AC
 * ``KIND`` ``error`` (the handler raises), ``sleep=S`` (wait S seconds before answering, to miss
   a timeout), ``nan`` (reply a model full of NaN);
 * ``ACTION`` the message type it hits: ``train``, ``train.top``, ``train.group``,
-  ``train.aggregate``, ``evaluate``, ``query`` (default: every training action).
+  ``train.aggregate``, ``evaluate``, ``query``, ``evaluate.final`` (the final model's delivery)
+  (default: every training action).
 
 Example: ``inject-fault = "3:2:error,0:1:error:train.top,5:*:nan"``.
 """
@@ -23,7 +24,7 @@ from mtf_grasp_app.settings import ConfigError
 
 __all__ = ["Fault", "parse_faults", "fault_for"]
 
-_ACTIONS = ("train", "train.top", "train.group", "train.aggregate", "evaluate", "query")
+_ACTIONS = ("train", "train.top", "train.group", "train.aggregate", "evaluate", "query", "evaluate.final")
 
 
 @dataclass(frozen=True)

@@ -27,6 +27,7 @@ from mtf_grasp_app.commands.deploy_local import (
     robot_node_configs,
 )
 from mtf_grasp_app.commands.flower_processes import free_port
+from mtf_grasp_app.grasp.checkpoint import load_model
 
 NUM_ROBOTS = 7
 STARTUP_TIMEOUT = 300.0  # seconds for the SuperLink and all SuperNodes to come up
@@ -156,6 +157,11 @@ def test_deployment_insecure_loopback_completes(tiny_synthetic, tmp_path):
         assert entry["bytes"]["physical"] == 3 * NUM_ROBOTS * theta
         assert entry["failures"] == {}
     assert (tmp_path / "out" / "deploy" / "model.pt").is_file()
+    # every robot's ClientApp saved the final model and the server checked each file's digest
+    delivered = results["final"]["delivered"]
+    assert sorted(delivered) == [str(i) for i in range(NUM_ROBOTS)] and results["final"]["delivery-failures"] == {}
+    for path in delivered.values():
+        assert load_model(path)[1]["run"] == "deploy"
     _assert_all_stopped(deployment, started, pids)
 
 

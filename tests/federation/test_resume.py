@@ -95,7 +95,8 @@ def test_resume_of_a_finished_run_only_evaluates(tiny_synthetic, tmp_path):
     run(config, first_id=100)
     before = final_model(config)
     grid = run({**config, "resume-from": str(Path(tmp_path) / "done")}, first_id=100)
-    assert {m.metadata.message_type for m in grid.delivered} == {"query"}
+    # no training: the ranking query, and the final model delivered again (robots that missed it get it)
+    assert {m.metadata.message_type for m in grid.delivered} == {"query", "evaluate.final"}
     res = results(config)
     assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == [1]
     after = final_model(config)
