@@ -11,18 +11,20 @@ trap 'rm -rf "$work"' EXIT
 started=$SECONDS
 
 # Install from a copy: pip builds in the source folder, and the repository stays as it was.
-cp -r strategies "$work/strategies"
-rm -rf "$work/strategies/build" "$work/strategies"/*.egg-info
+mkdir "$work/src"
+cp -r strategies "$work/src/strategies"
+rm -rf "$work/src/strategies/build" "$work/src/strategies"/*.egg-info
 "$python" -m venv "$work/venv"
 venv="$work/venv/bin"
-"$venv/python" -m pip install --quiet "$work/strategies" 'pytest>=8'
+"$venv/python" -m pip install --quiet "$work/src/strategies" 'pytest>=8'
 if "$venv/python" -m pip show torch >/dev/null 2>&1; then
   echo "check-strategies-alone: torch got installed with ./strategies" >&2
   exit 1
 fi
 
-# The import, from outside the repository so that the installed package is the one found.
-(cd "$work" && "$venv/python" -c "
+# The import, from outside the repository (and -P: not from the working folder), so that the
+# installed package is the one found.
+(cd "$work" && "$venv/python" -P -c "
 import sys
 from strategies import FedNova, MTFGrasp
 import strategies
