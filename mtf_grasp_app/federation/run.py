@@ -22,8 +22,8 @@ from mtf_grasp_app.federation.results import RunRecorder
 from mtf_grasp_app.federation.robot import evaluate_arrays, select_device
 from mtf_grasp_app.settings import ConfigError, RunSettings
 from strategies.errors import NotEnoughUpdates
-from strategies.mtf_grasp import MTFGrasp
 from strategies.metering import MeteredGrid
+from strategies.mtf_grasp import MTFGrasp
 from strategies.nodes import evaluate_robots, query_robots, wait_for_nodes
 from strategies.protocol import EPOCHS, NUM_EXAMPLES, ROUND_OFFSET
 from strategies.ranking import Ranking, RobotReport, natural_key, rank_robots

@@ -23,11 +23,11 @@ import torch
 from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
 
 from mtf_grasp_app.client_app import app as client_app
-from mtf_grasp_app.settings import load_settings
 from mtf_grasp_app.federation.robot import new_model
 from mtf_grasp_app.server_app import app as server_app
+from mtf_grasp_app.settings import load_settings
 from strategies import LocalGrid, MTFGrasp
-from strategies.mtf_grasp import NotEnoughUpdates
+from strategies.errors import NotEnoughUpdates
 from tests.strategies import toy_app
 
 N = 4
