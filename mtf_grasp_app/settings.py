@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -157,6 +158,51 @@ def _coerce(key: str, value: object, default: object) -> object:
     return value
 
 
+#: Largest accepted value of keys whose memory or time grows with them, and why that cap.
+#: A value past a cap is a typo or a unit slip far more often than an experiment; each cap sits
+#: well above the paper's schedule and what a 2-core laptop or one GPU can hold.
+UPPER_BOUNDS: dict[str, int | float] = {
+    # each input tensor is 4 x side^2 float32 per image and the networks' activations grow the
+    # same way: 1024 px (Jacquard's native size) is already ~16 MiB per image and layer
+    "image-size": 1024,
+    # the crop is cut from the original image (Cornell 640x480, Jacquard 1024x1024) before resizing
+    "crop-size": 2048,
+    # one batch of 1024 images at 224 px is ~0.8 GiB of inputs alone, before activations
+    "batch-size": 1024,
+    # every inner round is one more wave of messages and local training per group
+    "num-inner-rounds": 100,
+    # epochs multiply the training time of every round (the paper uses 5 and 15)
+    "top-epochs": 1000,
+    "low-epochs": 1000,
+    "local-epochs": 1000,
+    # results.json and checkpoint.pt keep one entry per round
+    "num-server-rounds": 10000,
+    # a wait longer than a week is no bound at all (and huge floats overflow timer arithmetic)
+    "node-timeout": 7 * 24 * 3600.0,
+    "phase-timeout": 7 * 24 * 3600.0,
+}
+
+
+def _check_run_name(name: str) -> None:
+    """``run-name`` is one plain folder name inside ``output-dir`` (empty: a generated name)."""
+    if not name:
+        return
+    problem = None
+    if not name.strip():
+        problem = "is blank"
+    elif name != name.strip():
+        problem = "has surrounding spaces"
+    elif "/" in name or "\\" in name or "\0" in name:
+        problem = "contains a path separator"
+    elif name in (".", ".."):
+        problem = "is not a folder name"
+    elif Path(name).is_absolute():
+        problem = "is an absolute path"
+    if problem is not None:
+        raise ConfigError("run-name", f"{name!r} {problem}; it must be a plain folder name inside output-dir "
+                                      "(letters, digits, '-', '_', '.'), e.g. \"mtf-avg-beta0.7\"")
+
+
 def _check(s: RunSettings) -> None:
     for key, choices in CHOICES.items():
         value = getattr(s, key)
@@ -196,12 +242,18 @@ def _check(s: RunSettings) -> None:
     for key in ("node_timeout", "phase_timeout"):
         if getattr(s, key) <= 0:
             raise ConfigError(key.replace("_", "-"), f"must be > 0, got {getattr(s, key)}")
+    for key, cap in UPPER_BOUNDS.items():
+        value = getattr(s, key.replace("-", "_"))
+        if value > cap:
+            raise ConfigError(key, f"must be <= {cap:g}, got {value:g} (a cap against memory or time blow-ups)")
+    _check_run_name(s.run_name)
 
 
 def _check_paths(s: RunSettings) -> None:
     """The files the server itself reads (robots check their own data where they load it)."""
     if s.resume_from and not Path(s.resume_from).expanduser().exists():
         raise ConfigError("resume-from", f"checkpoint {s.resume_from} does not exist")
+    _check_output_dir(s.output_dir)
     if s.evaluation == "robots":
         return  # the server reads no dataset
     if s.dataset != "synthetic" and not s.data_dir:
@@ -210,6 +262,24 @@ def _check_paths(s: RunSettings) -> None:
         raise ConfigError("data-dir", f"folder {s.data_dir} does not exist")
     if s.categories and not Path(s.categories).expanduser().is_file():
         raise ConfigError("categories", f"file {s.categories} does not exist")
+
+
+def _check_output_dir(output_dir: str) -> None:
+    """``output-dir`` is a folder this process can write into, or can be created as one.
+
+    Checked by the server before any robot loads data, so a typo does not cost the robots'
+    loading time and then fail with a raw ``NotADirectoryError``.
+    """
+    path = Path(output_dir).expanduser()
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        what = "is a file" if existing == path else f"cannot be created: {existing} is a file"
+        raise ConfigError("output-dir", f"{output_dir} {what}, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        where = "" if existing == path else f" (its nearest existing folder {existing})"
+        raise ConfigError("output-dir", f"{output_dir}{where} is not writable by this process")
 
 
 def load_settings(run_config: Mapping[str, object], check_paths: bool = True) -> RunSettings:

@@ -8,12 +8,13 @@ offer a few run-config keys as their own flags (``--beta 0.7``). Defaults and ch
 from __future__ import annotations
 
 import argparse
+import re
 import tomllib
 from collections.abc import Sequence
 from dataclasses import fields
 from pathlib import Path
 
-from mtf_grasp_app.settings import CHOICES, RunSettings, load_settings
+from mtf_grasp_app.settings import CHOICES, ConfigError, RunSettings, load_settings
 
 __all__ = ["add_run_config_option", "add_setting_options", "read_run_config_args", "settings_from_args"]
 
@@ -40,21 +41,68 @@ def add_setting_options(parser: argparse.ArgumentParser, keys: Sequence[str]) ->
             parser.add_argument(f"--{key}", type=kind, default=None, choices=choices, help=help_text)
 
 
+# A KEY=VALUE pair as ``flwr run --run-config`` splits them: a quoted value may hold spaces.
+_PAIR = re.compile(r"""(\S+?)=('[^']*'|"[^"]*"|\S+)""")
+_BARE_WORD = re.compile(r"^[A-Za-z_][\w.+-]*$")
+
+
+def _toml_value(key: str, text: str, item: str) -> object:
+    """One ``--run-config`` value, read as TOML; a bare word gets the quoting hint.
+
+    ``flwr run --run-config 'strategy=fedavg'`` stops with a generic "invalid format" message that
+    names no key; here the key and the fix are named.
+    """
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError as error:
+        if _BARE_WORD.match(text):
+            hint = (f"a string needs double quotes: {key}=\"{text}\" (in a shell: --run-config "
+                    f"'{key}=\"{text}\"')")
+        else:
+            hint = f"{error}; a string needs double quotes, e.g. {key}=\"...\""
+        raise ConfigError(key, f"--run-config {item!r}: {text!r} is not a TOML value: {hint}") from None
+
+
+def _read_toml_file(path: Path) -> dict[str, object]:
+    """A ``--run-config`` TOML file, with errors naming the file."""
+    try:
+        return dict(tomllib.loads(path.read_bytes().decode("utf-8")))
+    except UnicodeDecodeError as error:
+        raise ValueError(f"--run-config {path}: not UTF-8 text (byte offset {error.start})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"--run-config {path}: not valid TOML ({error}); strings need double quotes") from None
+
+
 def read_run_config_args(items: Sequence[str]) -> dict[str, object]:
-    """Merge ``--run-config`` arguments, in order: TOML files and ``KEY=VALUE`` pairs (``flwr run``
-    accepts one kind or the other, not both, so they are merged here)."""
+    """Merge ``--run-config`` arguments, in order: TOML files and ``KEY=VALUE`` pairs.
+
+    ``flwr run`` accepts one kind or the other, not both, so they are merged here. One argument
+    may hold several space-separated pairs, as with ``flwr run`` (``'lr=0.01 strategy="fedavg"'``).
+
+    Raises
+    ------
+    ConfigError
+        A value that is not TOML, naming the key (an unquoted string gets the quoted form).
+    ValueError
+        An argument that is neither a file nor KEY=VALUE pairs, or a file that is not TOML.
+    FileNotFoundError
+        A ``.toml`` argument that names no file.
+    """
     values: dict[str, object] = {}
     for item in items:
         path = Path(item)
         if path.suffix == ".toml" or path.is_file():
             if not path.is_file():
                 raise FileNotFoundError(f"--run-config: no file {path}")
-            values.update(tomllib.loads(path.read_text()))
-        elif "=" in item:
-            key, value = item.split("=", 1)
-            values[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
-        else:
-            raise ValueError(f"--run-config {item!r}: expected a TOML file or KEY=VALUE")
+            values.update(_read_toml_file(path))
+            continue
+        pairs = _PAIR.findall(item)
+        for key, text in pairs:  # first, so that 'run-name=my run' gets the quoting hint
+            values[key.strip()] = _toml_value(key.strip(), text.strip(), item)
+        leftover = _PAIR.sub("", item).strip()
+        if not pairs or leftover:
+            raise ValueError(f"--run-config {item!r}: expected a TOML file or KEY=VALUE pairs"
+                             + (f" (cannot read {leftover!r})" if pairs else ""))
     return values
 
 
