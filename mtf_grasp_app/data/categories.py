@@ -11,6 +11,8 @@ exists, so a sample's class comes from one of two sources:
       pcd0101,tools
 
   header exactly ``sample_id,category``; one row per sample; no empty field, no duplicate id;
+  names compared without case or surrounding space, and in a file that uses the paper's classes
+  every name must be one of them;
 * Cornell's **z.txt** (:func:`read_cornell_z_txt`), whose short object descriptions are mapped to
   a class by a keyword table (:func:`classify_description`, :func:`categories_from_z_txt`).
 
@@ -21,6 +23,8 @@ sample has none: a sample is never dropped silently.
 from __future__ import annotations
 
 import csv
+import difflib
+import io
 import logging
 import re
 from collections.abc import Iterable, Mapping, Sequence
@@ -40,6 +44,7 @@ __all__ = [
     "class_count_table",
     "classify_description",
     "count_classes",
+    "normalise_category",
     "object_ids_from_z_txt",
     "read_categories_csv",
     "read_cornell_z_txt",
@@ -263,11 +268,38 @@ def categories_from_z_txt(path: Path) -> dict[str, str]:
     }
 
 
+def normalise_category(name: str) -> str:
+    """A category name as compared and stored: lower case, single spaces, none around.
+
+    ``" Tools "`` and ``"tools"`` are one class; ``"Bottles  and Boxes"`` is ``"bottles and boxes"``.
+    """
+    return " ".join(name.split()).lower()
+
+
+def _decode_text(path: Path, what: str) -> str:
+    """The file as UTF-8 text (a byte-order mark dropped), or a ValueError naming file and line."""
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        line = raw[: error.start].count(b"\n") + 1
+        raise ValueError(
+            f"{path}:{line}: {what} is not UTF-8 text (byte 0x{raw[error.start]:02x} at offset {error.start});"
+            " save it as UTF-8"
+        ) from None
+
+
 def read_categories_csv(path: Path, allowed_classes: Iterable[str] | None = None) -> dict[str, str]:
     """Read a categories CSV: header ``sample_id,category``, then one row per sample.
 
     Surrounding spaces are stripped, blank lines skipped, a UTF-8 byte-order mark accepted; fields
-    may be quoted (a category containing a comma must be).
+    may be quoted (a category containing a comma must be). Category names are normalised
+    (:func:`normalise_category`: ``Tools``, `` tools `` and ``tools`` are one class).
+
+    Which names are known: with ``allowed_classes``, those. Without, a file that names any of
+    :data:`PAPER_CLASSES` is read as using the paper's classes, and every other name in it is
+    refused (``tool`` beside ``tools`` is a typo, not an eighth class: it would change every
+    robot's DDS). A file naming none of them defines its own classes, and any name is accepted.
 
     Parameters
     ----------
@@ -279,61 +311,75 @@ def read_categories_csv(path: Path, allowed_classes: Iterable[str] | None = None
     Returns
     -------
     dict
-        ``sample_id -> category`` in file order.
+        ``sample_id -> category`` (normalised) in file order.
 
     Raises
     ------
     FileNotFoundError
         ``path`` does not exist.
     ValueError
-        Wrong header, a row without exactly two fields, an empty field, a duplicate sample id or a
-        category outside ``allowed_classes`` (the message names the file and the line).
+        Not UTF-8 text, wrong header, a row without exactly two fields, an empty field, a
+        duplicate sample id or an unknown category (the message names the file and the line).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"categories file not found: {path}")
-    allowed = None if allowed_classes is None else set(allowed_classes)
+    rows = _category_rows(path)
+    if allowed_classes is not None:
+        allowed = {normalise_category(c) for c in allowed_classes}
+        scheme = "allowed"
+    else:
+        paper_line = next((line for line, _, category in rows if category in PAPER_CLASSES), None)
+        allowed = set(PAPER_CLASSES) if paper_line is not None else None
+        scheme = f"paper (a paper class on line {paper_line})"
     mapping: dict[str, str] = {}
+    for line_number, sample_id, category in rows:
+        if allowed is not None and category not in allowed:
+            close = difflib.get_close_matches(category, sorted(allowed), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            origin = "" if scheme == "allowed" else f" (the file uses the {scheme} classes)"
+            raise ValueError(
+                f"{path}:{line_number}: unknown category {category!r}; expected one of"
+                f" {', '.join(sorted(allowed))}{origin}{hint}"
+            )
+        mapping[sample_id] = category
+    return mapping
+
+
+def _category_rows(path: Path) -> list[tuple[int, str, str]]:
+    """``(line, sample_id, normalised category)`` of every data row, the syntax checked."""
+    text = _decode_text(path, "categories file")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows: list[tuple[int, str, str]] = []
     first_line: dict[str, int] = {}
-    with path.open(newline="", encoding="utf-8-sig") as handle:
-        reader = csv.reader(handle)
-        header_seen = False
-        for row in reader:
-            line_number = reader.line_num
-            fields = [field.strip() for field in row]
-            if not any(fields):
-                continue
-            if not header_seen:
-                if [f.lower() for f in fields] != ["sample_id", "category"]:
-                    raise ValueError(
-                        f"{path}:{line_number}: header must be 'sample_id,category',"
-                        f" got {','.join(row)!r}"
-                    )
-                header_seen = True
-                continue
-            if len(fields) != 2:
+    header_seen = False
+    for row in reader:
+        line_number = reader.line_num
+        fields = [field.strip() for field in row]
+        if not any(fields):
+            continue
+        if not header_seen:
+            if [f.lower() for f in fields] != ["sample_id", "category"]:
                 raise ValueError(
-                    f"{path}:{line_number}: expected 2 fields 'sample_id,category', got {len(fields)}"
+                    f"{path}:{line_number}: header must be 'sample_id,category', got {','.join(row)!r}"
                 )
-            sample_id, category = fields
-            if not sample_id or not category:
-                empty = "sample_id" if not sample_id else "category"
-                raise ValueError(f"{path}:{line_number}: empty {empty}")
-            if sample_id in mapping:
-                raise ValueError(
-                    f"{path}:{line_number}: duplicate sample_id {sample_id!r} (first on line"
-                    f" {first_line[sample_id]})"
-                )
-            if allowed is not None and category not in allowed:
-                raise ValueError(
-                    f"{path}:{line_number}: unknown category {category!r}; expected one of"
-                    f" {', '.join(sorted(allowed))}"
-                )
-            mapping[sample_id] = category
-            first_line[sample_id] = line_number
+            header_seen = True
+            continue
+        if len(fields) != 2:
+            raise ValueError(f"{path}:{line_number}: expected 2 fields 'sample_id,category', got {len(fields)}")
+        sample_id, category = fields
+        if not sample_id or not category:
+            empty = "sample_id" if not sample_id else "category"
+            raise ValueError(f"{path}:{line_number}: empty {empty}")
+        if sample_id in first_line:
+            raise ValueError(
+                f"{path}:{line_number}: duplicate sample_id {sample_id!r} (first on line {first_line[sample_id]})"
+            )
+        first_line[sample_id] = line_number
+        rows.append((line_number, sample_id, normalise_category(category)))
     if not header_seen:
         raise ValueError(f"{path}: empty file, expected a 'sample_id,category' header")
-    return mapping
+    return rows
 
 
 def write_categories_csv(path: Path, categories: Mapping[str, str]) -> None:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mtf_grasp_app.data.annotations import drawable_in_image, png_shape, warn_left_out
 from mtf_grasp_app.data.categories import object_ids_from_z_txt
 from mtf_grasp_app.data.samples import SampleFiles
 
@@ -32,12 +33,14 @@ _RGB_NAME = re.compile(r"^pcd(\d{4})r\.png$")
 _IGNORED_FOLDERS = {"backgrounds"}
 
 
-def read_rectangles(path: Path) -> tuple[np.ndarray, int]:
+def read_rectangles(path: Path, image_shape: tuple[int, int] | None = None) -> tuple[np.ndarray, int]:
     """Read a Cornell rectangle file (``cpos.txt`` / ``cneg.txt``).
 
     Four lines per rectangle, each ``x y`` (column, row; floats). CRLF line endings, trailing
     spaces and blank lines are accepted. A rectangle with a NaN (or infinite) coordinate is skipped
-    and counted.
+    and counted. With ``image_shape`` ``(rows, columns)``, a finite rectangle that cannot lie on
+    that image (centre off it, or a side longer than its diagonal) is left out with a warning that
+    names the file and the rectangle's first line.
 
     Returns
     -------
@@ -81,8 +84,13 @@ def read_rectangles(path: Path) -> tuple[np.ndarray, int]:
             f" the file has {len(points)} corner lines, not a multiple of 4"
         )
     corners = np.asarray(points, dtype=np.float64).reshape(-1, 4, 2)
-    usable = np.isfinite(corners).all(axis=(1, 2))
-    return corners[usable].astype(np.float32), int((~usable).sum())
+    finite = np.isfinite(corners).all(axis=(1, 2))
+    usable = finite
+    if image_shape is not None:
+        usable = finite & drawable_in_image(corners, image_shape)
+        off_image = finite & ~usable
+        warn_left_out(path, [line_numbers[4 * i] for i in np.flatnonzero(off_image)], image_shape)
+    return corners[usable].astype(np.float32), int((~finite).sum())
 
 
 def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
@@ -101,7 +109,8 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
     -------
     list of SampleFiles
         Sorted by sample id (``"pcd0100"``, ...). Samples without a usable positive rectangle are
-        left out with a warning; rectangles containing NaN are skipped with a warning per file.
+        left out with a warning; rectangles containing NaN, or off the sample's image, are skipped
+        with a warning per file.
 
     Raises
     ------
@@ -165,7 +174,7 @@ def _find_rgb_images(root: Path) -> dict[str, Path]:
 
 def _read_sample(sample_id: str, rgb_path: Path, object_ids: dict[str, str]) -> SampleFiles | None:
     """The record of one image, or None (with a warning) when it has no usable positive."""
-    grasps = _read_positives(rgb_path.parent / f"{sample_id}cpos.txt", sample_id)
+    grasps = _read_positives(rgb_path.parent / f"{sample_id}cpos.txt", sample_id, png_shape(rgb_path))
     if grasps is None:
         return None
     depth_path, pointcloud_path = _depth_source(rgb_path.parent, sample_id)
@@ -179,9 +188,9 @@ def _read_sample(sample_id: str, rgb_path: Path, object_ids: dict[str, str]) -> 
     )
 
 
-def _read_positives(cpos_path: Path, sample_id: str) -> np.ndarray | None:
-    """The usable positive rectangles of ``cpos_path``, or None when there is none."""
-    grasps, n_nan = read_rectangles(cpos_path)
+def _read_positives(cpos_path: Path, sample_id: str, image_shape: tuple[int, int] | None) -> np.ndarray | None:
+    """The usable positive rectangles of ``cpos_path`` on its image, or None when there is none."""
+    grasps, n_nan = read_rectangles(cpos_path, image_shape)
     if n_nan:
         logger.warning("%s: skipped %d rectangle(s) containing NaN", cpos_path, n_nan)
     if len(grasps) == 0:

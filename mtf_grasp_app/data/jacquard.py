@@ -12,7 +12,8 @@ Layout read (see ``docs/data.md``)::
 i.e. clockwise on screen; our :class:`~mtf_grasp_app.grasp.geometry.Grasp` angle is counter-clockwise on
 screen, hence ``angle = -radians(theta)``. ``opening`` is the gripper opening (our ``length``),
 ``jaw`` the jaw size (our ``width``). Each (x, y, theta, opening) appears once per jaw size; every
-line is kept as its own ground-truth rectangle.
+line is kept as its own ground-truth rectangle; a line that cannot lie on the view's image
+(centre off it, or longer than its diagonal) is left out with a warning.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mtf_grasp_app.data.annotations import drawable_in_image, png_shape, warn_left_out
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
 
@@ -46,8 +48,16 @@ def jacquard_line_to_grasp(x: float, y: float, theta_deg: float, opening: float,
     )
 
 
-def read_jacquard_grasps(path: Path) -> np.ndarray:
+def read_jacquard_grasps(path: Path, image_shape: tuple[int, int] | None = None) -> np.ndarray:
     """Read a Jacquard ``grasps.txt`` into rectangle corners ``(N, 4, 2)`` float32.
+
+    Parameters
+    ----------
+    path : Path
+        The grasp file.
+    image_shape : (rows, columns), optional
+        The view's image size: grasps that cannot lie on it (centre off the image, or longer than
+        its diagonal, e.g. ``x = 1e30``) are left out with a warning naming the file and lines.
 
     Raises
     ------
@@ -61,6 +71,7 @@ def read_jacquard_grasps(path: Path) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"Jacquard grasp file not found: {path}")
     corners: list[np.ndarray] = []
+    line_numbers: list[int] = []
     text = path.read_bytes().decode("ascii", errors="replace")
     for line_number, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -76,9 +87,15 @@ def read_jacquard_grasps(path: Path) -> np.ndarray:
                 f" got {line.strip()!r}"
             )
         corners.append(jacquard_line_to_grasp(*values).corners())
+        line_numbers.append(line_number)
     if not corners:
         return np.zeros((0, 4, 2), dtype=np.float32)
-    return np.stack(corners).astype(np.float32)
+    stacked = np.stack(corners)
+    if image_shape is not None:
+        keep = drawable_in_image(stacked, image_shape)
+        warn_left_out(path, [n for n, k in zip(line_numbers, keep, strict=True) if not k], image_shape)
+        stacked = stacked[keep]
+    return stacked.astype(np.float32)
 
 
 def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleFiles]:
@@ -164,7 +181,7 @@ def _read_view(grasp_path: Path, view: str, object_id: str, depth: str) -> Sampl
     for needed in (rgb_path, depth_path):
         if not needed.is_file():
             raise FileNotFoundError(f"Jacquard view {view}_{object_id}: {needed} not found")
-    grasps = read_jacquard_grasps(grasp_path)
+    grasps = read_jacquard_grasps(grasp_path, png_shape(rgb_path))
     if len(grasps) == 0:
         logger.warning("%s: no grasp, view left out", grasp_path)
         return None

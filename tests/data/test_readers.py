@@ -243,14 +243,14 @@ def test_depth_from_pointcloud_places_points_and_inpaints(tmp_path: Path) -> Non
 
 
 def test_cornell_sample_with_pointcloud_only(tmp_path: Path) -> None:
-    _write_cornell_sample(tmp_path / "01", "pcd0100", RECT_A, size=(3, 4))
+    _write_cornell_sample(tmp_path / "01", "pcd0100", RECT_A, size=(4, 4))  # RECT_A's centre (3, 3) on it
     (tmp_path / "01" / "pcd0100d.tiff").unlink()
-    _write_pcd(tmp_path / "01" / "pcd0100.txt", [(0.0, 0.0, 700.0, i) for i in range(12)])
+    _write_pcd(tmp_path / "01" / "pcd0100.txt", [(0.0, 0.0, 700.0, i) for i in range(16)])
     record = read_cornell(tmp_path)[0]
     assert record.depth_path is None
     assert record.pointcloud_path == tmp_path / "01" / "pcd0100.txt"
     _, depth = load_rgbd(record)
-    np.testing.assert_allclose(depth, np.full((3, 4), 0.7, np.float32))
+    np.testing.assert_allclose(depth, np.full((4, 4), 0.7, np.float32))
 
 
 def test_pointcloud_malformed_line(tmp_path: Path) -> None:
