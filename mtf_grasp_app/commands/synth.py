@@ -1,4 +1,4 @@
-"""``mtf-grasp synth``: write the built-in synthetic grasp dataset to a folder."""
+"""``mtf-grasp synth``: write the built-in synthetic grasp dataset, to a folder or into the cache."""
 
 from __future__ import annotations
 
@@ -7,31 +7,56 @@ import time
 from pathlib import Path
 
 from mtf_grasp_app.data.categories import PAPER_CLASSES, class_count_table
-from mtf_grasp_app.data.synthetic import generate_synthetic, scaled_class_counts
+from mtf_grasp_app.data.synthetic import (
+    DEFAULT_IMAGES,
+    MAX_IMAGES,
+    class_counts_for_images,
+    ensure_synthetic,
+    generate_synthetic,
+    scaled_class_counts,
+    synthetic_cache_folder,
+)
 
 __all__ = ["configure_parser", "run"]
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Options of ``mtf-grasp synth``."""
-    parser.add_argument("--out", type=Path, required=True, help="dataset folder to create")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="dataset folder to create (default: the cache folder that runs with "
+                             "dataset = \"synthetic\" and this --num-images and --seed read; kept if already there)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument(
-        "--scale",
-        type=float,
-        default=1.0,
-        help="multiply every class count (default 1: 885 images); at least 2 per class",
-    )
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--num-images", type=int, default=None,
+                      help=f"images in all, in the paper's class proportions (default {DEFAULT_IMAGES}; "
+                           f"at most {MAX_IMAGES}); run config 'synthetic-images' reads the same set")
+    size.add_argument("--scale", type=float, default=None,
+                      help="multiply every class count instead (at least 2 per class; needs --out)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     """Write the synthetic dataset and print what was written (size, time, images per class)."""
-    counts = scaled_class_counts(args.scale)
     started = time.monotonic()
-    out = generate_synthetic(args.out, seed=args.seed, class_counts=counts, progress=not args.quiet)
+    try:
+        if args.scale is not None:
+            if args.out is None:
+                raise ValueError("--scale needs --out (the cache holds sizes given by --num-images)")
+            counts = scaled_class_counts(args.scale)
+        else:
+            counts = class_counts_for_images(DEFAULT_IMAGES if args.num_images is None else args.num_images)
+    except ValueError as err:
+        print(f"mtf-grasp synth: {err}")
+        return 2
+    what = "wrote {n} images to {out}"
+    if args.out is not None:
+        out = generate_synthetic(args.out, seed=args.seed, class_counts=counts, progress=not args.quiet)
+    else:
+        if (synthetic_cache_folder(args.seed, sum(counts)) / "synthetic.json").is_file():
+            what = "{n} images already in the cache at {out}"
+        out = ensure_synthetic(seed=args.seed, num_images=sum(counts), progress=not args.quiet)
     elapsed = time.monotonic() - started
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
-    print(f"wrote {sum(counts)} images to {out} ({size / 1e6:.1f} MB, {elapsed:.1f} s)")
+    print(what.format(n=sum(counts), out=out) + f" ({size / 1e6:.1f} MB, {elapsed:.1f} s)")
     print(class_count_table([c for c, n in zip(PAPER_CLASSES, counts, strict=True) for _ in range(n)]))
     return 0

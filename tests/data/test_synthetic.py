@@ -24,12 +24,16 @@ from mtf_grasp_app.data.categories import (
 from mtf_grasp_app.data.cornell import read_cornell, read_rectangles
 from mtf_grasp_app.data.images import load_rgbd
 from mtf_grasp_app.data.synthetic import (
+    DEFAULT_IMAGES,
+    MAX_IMAGES,
     MAX_OPENING,
     SyntheticView,
+    class_counts_for_images,
     ensure_synthetic,
     generate_synthetic,
     iter_synthetic_views,
     scaled_class_counts,
+    synthetic_cache_folder,
     writer,
 )
 from mtf_grasp_app.data.synthetic.objects import build_object
@@ -264,3 +268,64 @@ def test_cli_synth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     printed = capsys.readouterr().out
     assert f"wrote 14 images to {out}" in printed
     assert "wearables" in printed and "885" in printed
+
+
+# ---------------------------------------------------------------------------- sizes
+def test_class_counts_for_images_keeps_the_paper_proportions() -> None:
+    assert DEFAULT_IMAGES == 885
+    assert class_counts_for_images(885) == PAPER_CLASS_COUNTS
+    assert class_counts_for_images(1770) == tuple(2 * c for c in PAPER_CLASS_COUNTS)
+    assert class_counts_for_images(7) == (1,) * 7
+    for n in (14, 100, 2000, 4321, MAX_IMAGES):
+        counts = class_counts_for_images(n)
+        assert sum(counts) == n and min(counts) >= 1
+        # largest remainder: every class within one image of its exact share
+        for count, paper in zip(counts, PAPER_CLASS_COUNTS, strict=True):
+            assert abs(count - n * paper / 885) < 1
+    # 100 images: shares 11.07 21.13 13.90 12.66 8.14 12.09 21.02 -> floors sum 98, the two
+    # largest fractional parts (bottles and boxes .90, kitchen items .66) get the last two
+    assert class_counts_for_images(100) == (11, 21, 14, 13, 8, 12, 21)
+
+
+@pytest.mark.parametrize("bad", [6, 0, -5, MAX_IMAGES + 1, 12.5])
+def test_class_counts_for_images_refuses_impossible_sizes(bad: float) -> None:
+    with pytest.raises(ValueError, match="number of images"):
+        class_counts_for_images(bad)
+
+
+def test_cache_folder_is_keyed_by_seed_and_size(tmp_path: Path) -> None:
+    # the default size keeps the folder name the cache always had
+    assert synthetic_cache_folder(0, 885, tmp_path) == tmp_path / "synthetic-v1-seed0"
+    assert synthetic_cache_folder(3, 9900, tmp_path) == tmp_path / "synthetic-v1-seed3-n9900"
+
+
+def test_ensure_synthetic_generates_each_size_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+    real = writer.generate_synthetic
+
+    def counting_generate(out: Path, seed: int = 0, class_counts=PAPER_CLASS_COUNTS, **_: object) -> Path:
+        calls.append((out.name, tuple(class_counts)))
+        return real(out, seed=seed, class_counts=class_counts, progress=False)
+
+    monkeypatch.setattr(writer, "generate_synthetic", counting_generate)
+    small = ensure_synthetic(seed=1, root=tmp_path, num_images=7)
+    larger = ensure_synthetic(seed=1, root=tmp_path, num_images=9)
+    assert ensure_synthetic(seed=1, root=tmp_path, num_images=7) == small
+    assert calls == [("synthetic-v1-seed1-n7", (1,) * 7), ("synthetic-v1-seed1-n9", (1, 2, 1, 1, 1, 1, 2))]
+    assert len(read_cornell(small)) == 7 and len(read_cornell(larger)) == 9
+    with pytest.raises(ValueError, match="number of images"):
+        ensure_synthetic(seed=1, root=tmp_path, num_images=3)
+
+
+def test_cli_synth_num_images_into_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("MTF_GRASP_CACHE", str(tmp_path / "cache"))
+    folder = tmp_path / "cache" / "synthetic-v1-seed2-n8"
+    assert main(["synth", "--num-images", "8", "--seed", "2", "--quiet"]) == 0
+    assert f"wrote 8 images to {folder}" in capsys.readouterr().out
+    assert len(read_cornell(folder)) == 8
+    assert main(["synth", "--num-images", "8", "--seed", "2", "--quiet"]) == 0
+    assert f"8 images already in the cache at {folder}" in capsys.readouterr().out
+    assert main(["synth", "--num-images", "3", "--quiet"]) == 2
+    assert "number of images must be in [7, 9900]" in capsys.readouterr().out
+    assert main(["synth", "--scale", "0.01", "--quiet"]) == 2  # the cache holds --num-images sizes only

@@ -31,28 +31,40 @@ Files: ``NN/pcdXXXXr.png`` (640x480 RGB), ``NN/pcdXXXXd.tiff`` (480x640 float32 
 the floating-point predictor), ``NN/pcdXXXXcpos.txt`` / ``cneg.txt`` (Cornell's CRLF text),
 ``z.txt`` (one line per rectangle: image id, object id, description, background id),
 ``categories.csv`` and ``synthetic.json`` (seed, version, class counts).
+
+Sizes: the default set is the paper's 885 images; :func:`class_counts_for_images` splits any
+number of images (7 to 9 900) over the classes in the same proportions, and
+:func:`ensure_synthetic` caches each size and seed in its own folder.
 """
 
 from mtf_grasp_app.data.synthetic.objects import MAX_OPENING
 from mtf_grasp_app.data.synthetic.scene import (
     IMAGE_SHAPE,
+    MAX_IMAGES,
     SyntheticView,
+    class_counts_for_images,
     iter_synthetic_views,
     scaled_class_counts,
 )
 from mtf_grasp_app.data.synthetic.writer import (
+    DEFAULT_IMAGES,
     GENERATOR_VERSION,
     ensure_synthetic,
     generate_synthetic,
+    synthetic_cache_folder,
 )
 
 __all__ = [
+    "DEFAULT_IMAGES",
     "GENERATOR_VERSION",
     "IMAGE_SHAPE",
+    "MAX_IMAGES",
     "MAX_OPENING",
     "SyntheticView",
+    "class_counts_for_images",
     "ensure_synthetic",
     "generate_synthetic",
     "iter_synthetic_views",
     "scaled_class_counts",
+    "synthetic_cache_folder",
 ]

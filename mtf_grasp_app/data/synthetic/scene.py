@@ -33,10 +33,12 @@ from mtf_grasp_app.grasp.geometry import Grasp
 
 __all__ = [
     "IMAGE_SHAPE",
+    "MAX_IMAGES",
     "SyntheticView",
     "iter_synthetic_views",
     "plan_objects",
     "render_view",
+    "class_counts_for_images",
     "scaled_class_counts",
 ]
 
@@ -44,7 +46,8 @@ __all__ = [
 IMAGE_SHAPE = (480, 640)
 
 _FIRST_IMAGE_ID = 100  # Cornell's ids start at 0100
-_MAX_IMAGES = 9900  # ids stay four digits (0100..9999)
+#: Most images one dataset holds: Cornell's ids are four digits (0100..9999).
+MAX_IMAGES = 9900
 _N_BACKGROUNDS = 12
 # Depth is quantised like a Kinect's (~1 mm steps at 0.6 m); a power of two keeps the float32
 # mantissas short, so the TIFFs compress.
@@ -107,6 +110,42 @@ def scaled_class_counts(
     return tuple(max(2, int(round(count * scale))) for count in class_counts)
 
 
+def class_counts_for_images(
+    num_images: int, class_counts: Sequence[int] = PAPER_CLASS_COUNTS
+) -> tuple[int, ...]:
+    """Split ``num_images`` over the classes in the proportions of ``class_counts``.
+
+    Largest-remainder rounding: each class gets the floor of its exact share, and the images left
+    over go to the classes with the largest fractional parts (ties to the earlier class); a class
+    still without an image takes one from the largest class. The counts sum to ``num_images``
+    exactly, every class has at least one image, and the paper's 885 gives the paper's own counts.
+
+    Raises
+    ------
+    ValueError
+        ``num_images`` is not an integer in ``[len(class_counts), MAX_IMAGES]``.
+    """
+    if isinstance(num_images, bool) or int(num_images) != num_images:
+        raise ValueError(f"the number of images must be an integer, got {num_images!r}")
+    num_images = int(num_images)
+    if not len(class_counts) <= num_images <= MAX_IMAGES:
+        raise ValueError(f"the number of images must be in [{len(class_counts)}, {MAX_IMAGES}] "
+                         f"(one per class at least; Cornell's ids are four digits), got {num_images}")
+    total = sum(class_counts)
+    exact = [num_images * count / total for count in class_counts]
+    counts = [math.floor(share) for share in exact]
+    by_remainder = sorted(range(len(exact)), key=lambda k: (-(exact[k] - counts[k]), k))
+    for k in by_remainder[: num_images - sum(counts)]:
+        counts[k] += 1
+    # Tiny sets (under ~13 images) could leave a small class empty: it takes one image from the
+    # largest class instead, so that every class is present.
+    for k in [k for k, count in enumerate(counts) if count == 0]:
+        largest = max(range(len(counts)), key=lambda i: (counts[i], -i))
+        counts[largest] -= 1
+        counts[k] += 1
+    return tuple(counts)
+
+
 def _views_per_object(n_images: int, rng: np.random.Generator) -> list[int]:
     """Split a class's images into objects of 2-5 views (a lone image only if the class has one)."""
     sizes = []
@@ -132,9 +171,9 @@ def _check_class_counts(class_counts: Sequence[int]) -> None:
     total = int(sum(class_counts))
     if total == 0:
         raise ValueError("class_counts are all zero: nothing to generate")
-    if total > _MAX_IMAGES:
+    if total > MAX_IMAGES:
         raise ValueError(
-            f"at most {_MAX_IMAGES} images fit Cornell's four-digit ids, asked for {total}"
+            f"at most {MAX_IMAGES} images fit Cornell's four-digit ids, asked for {total}"
         )
 
 
