@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 from flwr.app import ArrayRecord, Context
 from flwr.common import log
@@ -17,11 +18,11 @@ from flwr.serverapp import Grid, ServerApp
 
 from mtf_grasp_app.federation.delivery import deliver_final_model
 from mtf_grasp_app.federation.logs import use_flower_console
-from mtf_grasp_app.federation.results import RunRecorder, load_checkpoint, run_directory
+from mtf_grasp_app.federation.results import RunRecorder, claim_run_folder, load_checkpoint
 from mtf_grasp_app.federation.robot import new_model
 from mtf_grasp_app.federation.run import ServerRun, final_evaluation, preflight, run_mtf, run_vanilla
 from mtf_grasp_app.grasp.models import count_parameters
-from mtf_grasp_app.settings import load_settings
+from mtf_grasp_app.settings import RunSettings, load_settings
 from strategies.metering import MeteredGrid
 
 use_flower_console()
@@ -33,11 +34,13 @@ def main(grid: Grid, context: Context) -> None:
     """Run one federated experiment as the run config describes."""
     settings = load_settings(context.run_config)
     checkpoint = load_checkpoint(settings.resume_from) if settings.resume_from else None
-    if checkpoint is not None:
-        resume_path = Path(settings.resume_from).expanduser()
-        run_dir = resume_path if resume_path.is_dir() else resume_path.parent
-    else:
-        run_dir = run_directory(settings)
+    # checked (resume config, no overwrite) and locked before anything is written into it
+    with claim_run_folder(settings, checkpoint) as run_dir:
+        _run(grid, settings, checkpoint, run_dir)
+
+
+def _run(grid: Grid, settings: RunSettings, checkpoint: dict[str, Any] | None, run_dir: Path) -> None:
+    """The run itself, in a run folder this process holds."""
     model = new_model(settings)
     if checkpoint is not None:
         model.load_state_dict(checkpoint["state_dict"])
@@ -59,12 +62,16 @@ def main(grid: Grid, context: Context) -> None:
             final_arrays = run_mtf(run, arrays, reports, first_round, checkpoint)
         else:
             final_arrays = run_vanilla(run, arrays, reports, first_round)
+        recorder.save_model(final_arrays)
+        final = final_evaluation(run, final_arrays)
+        final.update(deliver_final_model(run.grid, run.keys, final_arrays, run_dir.name, settings))
     except Exception as err:
         recorder.finish({"error": f"{type(err).__name__}: {err}"}, status="failed")
         log(logging.ERROR, "Run failed: %s (finished rounds are kept in %s)", err, recorder.results_path)
         raise
-    recorder.save_model(final_arrays)
-    final = final_evaluation(run, final_arrays)
-    final.update(deliver_final_model(run.grid, run.keys, final_arrays, run_dir.name, settings))
+    except (KeyboardInterrupt, SystemExit) as err:  # SIGINT, or Flower's SIGTERM handler's sys.exit
+        recorder.finish({"error": f"interrupted ({type(err).__name__})"}, status="interrupted")
+        log(logging.WARNING, "Run interrupted (finished rounds are kept in %s)", recorder.results_path)
+        raise
     recorder.finish(final)
     log(logging.INFO, "Final accuracy %.4f; results in %s", final["accuracy"], recorder.results_path)
