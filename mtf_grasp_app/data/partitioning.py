@@ -3,7 +3,9 @@
 Every partitioner takes the class label of each training sample and returns, per robot, the
 indices of its samples. Each sample lands on exactly one robot; results depend only on the labels,
 the parameters and the seed. "Divided among k robots" means split as evenly as possible, with the
-robot that receives the one extra sample rotating from class to class.
+robot that receives the one extra sample rotating from class to class: class c's deal starts
+``c * max(1, k // C)`` robots along (C classes): at robot c while there are fewer than 2C robots,
+spread evenly around a fleet of many robots.
 
 Worked example (n = 4 robots, j = 2, 10 samples of class A and 6 of class B):
 
@@ -154,21 +156,44 @@ def partition(
             members = rng.permutation(by_class[c])
             if method == "quantity":
                 cut = int(round(beta * len(members)))
-                _deal(members[:cut], robots[:num_top], k, parts)
-                _deal(members[cut:], robots[num_top:], k, parts)
+                top, low = robots[:num_top], robots[num_top:]
+                _deal(members[:cut], top, _deal_start(k, len(top), len(order)), parts)
+                _deal(members[cut:], low, _deal_start(k, len(low), len(order)), parts)
             else:
                 owner = k % num_robots
                 cut = int(round((1.0 - alpha) * len(members)))
                 parts[owner].extend(int(i) for i in members[:cut])
-                _deal(members[cut:], [r for r in robots if r != owner], k, parts)
+                others = [r for r in robots if r != owner]
+                _deal(members[cut:], others, _deal_start(k, len(others), len(order)), parts)
     empty = [r for r, p in enumerate(parts) if not p]
     if empty:
         raise ValueError(
-            f"robots {empty} receive no samples under partitioning={method!r} "
+            f"{_robot_list(empty)} receive no samples under partitioning={method!r} "
             f"(n={num_robots}, {len(labels)} samples, {len(order)} classes, beta={beta}, alpha={alpha}): "
             "use fewer robots, more data, or a larger alpha / a beta further from 0 and 1"
         )
     return [sorted(p) for p in parts]
+
+
+def _deal_start(class_index: int, num_robots: int, num_classes: int) -> int:
+    """Where class ``class_index``'s deal over ``num_robots`` robots starts (before the modulo).
+
+    Class k starts k * max(1, n // C) robots along: with fewer than twice as many robots as
+    classes that is robot k (the rule of the paper-sized runs, whose numbers it keeps), and with
+    many robots the C classes' starts spread evenly around them. Were every class to start within
+    the first C robots, a class with fewer samples than robots would give all of its samples to
+    the same first robots, and the robots at the end would receive nothing from any class although
+    the data would suffice.
+    """
+    return class_index * max(1, num_robots // max(1, num_classes))
+
+
+def _robot_list(robots: Sequence[int], shown: int = 5) -> str:
+    """``robots [2, 3, 4]`` or, for a long list, its count and first ids: ``900 robots [2, 3, …]``."""
+    if len(robots) <= shown:
+        return f"robots {list(robots)}"
+    first = ", ".join(str(r) for r in robots[:shown])
+    return f"{len(robots)} robots [{first}, …]"
 
 
 def class_counts(labels: Sequence[str], indices: Sequence[int], classes: Sequence[str]) -> list[int]:
