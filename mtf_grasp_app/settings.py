@@ -17,6 +17,7 @@ from pathlib import Path
 from mtf_grasp_app.data.loading import DATASETS, DataSpec
 from mtf_grasp_app.data.partitioning import PARTITIONINGS, PartitionSpec
 from mtf_grasp_app.data.splits import SPLITS
+from mtf_grasp_app.data.synthetic import DEFAULT_IMAGES, MAX_IMAGES
 from mtf_grasp_app.grasp.devices import check_device_name
 from mtf_grasp_app.grasp.models import MODEL_NAMES
 from mtf_grasp_app.grasp.optim import OPTIMIZERS
@@ -72,6 +73,7 @@ class RunSettings:
     dataset: str = "synthetic"
     data_dir: str = ""
     categories: str = ""
+    synthetic_images: int = DEFAULT_IMAGES
     split: str = "image-wise"
     test_fraction: float = 0.1
     partitioning: str = "quantity"
@@ -112,7 +114,7 @@ class RunSettings:
     def data(self) -> DataSpec:
         """The dataset, its preprocessing and its held-out split, as :func:`~mtf_grasp_app.data.loading.load_data` takes them."""
         return DataSpec(self.dataset, self.data_dir, self.categories, self.image_size, self.crop_size, self.split,
-                        self.test_fraction, self.seed)
+                        self.test_fraction, self.seed, self.synthetic_images)
 
     @property
     def partition(self) -> PartitionSpec:
@@ -219,6 +221,9 @@ def _check(s: RunSettings) -> None:
     for key in ("beta", "alpha"):
         if not 0.0 <= getattr(s, key) <= 1.0:
             raise ConfigError(key, f"must be in [0, 1], got {getattr(s, key)}")
+    if not 7 <= s.synthetic_images <= MAX_IMAGES:
+        raise ConfigError("synthetic-images", f"must be in [7, {MAX_IMAGES}] (one image per class at least; "
+                                              f"Cornell's ids are four digits), got {s.synthetic_images}")
     if not 0.0 < s.test_fraction < 1.0:
         raise ConfigError("test-fraction", f"must be in (0, 1), got {s.test_fraction}")
     for key in ("lambda_dds", "lambda_dqs"):

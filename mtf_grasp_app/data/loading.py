@@ -5,8 +5,9 @@ Every command and the Flower app call :func:`load_data` with a :class:`DataSpec`
 
 Datasets and where their categories come from:
 
-* ``"synthetic"`` — the built-in synthetic set (:func:`~mtf_grasp_app.data.synthetic.ensure_synthetic`,
-  generated into the cache the first time), or a synthetic folder given as ``data_dir``.
+* ``"synthetic"`` — the built-in synthetic set of ``synthetic_images`` images
+  (:func:`~mtf_grasp_app.data.synthetic.ensure_synthetic`, generated into the cache the first
+  time, one folder per size), or a synthetic folder given as ``data_dir``.
   Categories: its ``categories.csv`` (or the ``categories`` file, when given).
 * ``"cornell"`` — :func:`~mtf_grasp_app.data.cornell.read_cornell` on ``data_dir``. Categories: the
   ``categories`` file, picked by its name — ``*.csv`` is a categories CSV, ``z.txt`` (any
@@ -36,7 +37,7 @@ from mtf_grasp_app.data.jacquard import read_jacquard
 from mtf_grasp_app.data.preprocess import PreparedArrays, prepare
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.splits import SPLITS, split_indices
-from mtf_grasp_app.data.synthetic import ensure_synthetic
+from mtf_grasp_app.data.synthetic import DEFAULT_IMAGES, ensure_synthetic
 
 __all__ = ["DATASETS", "DataSpec", "DataSplits", "clear_loaded", "load_data"]
 
@@ -69,6 +70,9 @@ class DataSpec:
         Share of samples held out for testing.
     seed : int
         Seed of the image-wise shuffle.
+    synthetic_images : int
+        Size of the built-in synthetic set (``dataset="synthetic"`` without ``data_dir``), split
+        over the classes in the paper's proportions; the default 885 is the paper's own counts.
     """
 
     dataset: str
@@ -79,18 +83,30 @@ class DataSpec:
     split: str
     test_fraction: float
     seed: int
+    synthetic_images: int = DEFAULT_IMAGES
 
     @property
     def input_crop_size(self) -> int | None:
         """The crop model inputs are cut with: ``crop_size``, or None where whole images are resized (Jacquard)."""
         return None if self.dataset == "jacquard" else self.crop_size
 
+    @property
+    def builtin_synthetic(self) -> bool:
+        """Whether the samples are the built-in synthetic set of ``synthetic_images`` images."""
+        return self.dataset == "synthetic" and not self.data_dir
+
     def resolved(self) -> DataSpec:
-        """The same spec with absolute paths, so one folder named two ways is loaded once."""
+        """The same spec with absolute paths, so one folder named two ways is loaded once.
+
+        ``synthetic_images`` only matters for the built-in set; elsewhere it takes its default, so
+        it does not split the in-process memo.
+        """
         def resolve(path: str) -> str:
             return str(Path(path).expanduser().resolve()) if path else ""
 
-        return dataclasses.replace(self, data_dir=resolve(self.data_dir), categories=resolve(self.categories))
+        images = self.synthetic_images if self.builtin_synthetic else DEFAULT_IMAGES
+        return dataclasses.replace(self, data_dir=resolve(self.data_dir), categories=resolve(self.categories),
+                                   synthetic_images=images)
 
 
 @dataclass(frozen=True)
@@ -175,10 +191,12 @@ def _class_order(categories: list[str]) -> tuple[str, ...]:
     return tuple(sorted(present))
 
 
-def _read_records(dataset: str, data_dir: str) -> tuple[list[SampleFiles], Path]:
+def _read_records(dataset: str, data_dir: str, synthetic_images: int) -> tuple[list[SampleFiles], Path]:
     if dataset == "synthetic":
         if not data_dir:
-            root = Path(ensure_synthetic(seed=0))
+            # Generated into the cache the first time, one folder per size (robots sharing a
+            # machine find the folder the server or the first robot wrote).
+            root = Path(ensure_synthetic(seed=0, num_images=synthetic_images))
         else:
             root = _existing_dir(data_dir, dataset)
         return read_cornell(root), root
@@ -220,7 +238,7 @@ def load_data(spec: DataSpec) -> DataSplits:
 
 @functools.cache
 def _load_resolved(spec: DataSpec) -> DataSplits:
-    records, root = _read_records(spec.dataset, spec.data_dir)
+    records, root = _read_records(spec.dataset, spec.data_dir, spec.synthetic_images)
     if not records:
         raise ValueError(f"dataset {spec.dataset!r} at {root} has no usable sample")
     labels, label_source = _categories(records, spec.dataset, root, spec.categories)
