@@ -32,7 +32,7 @@ from flwr.common import log
 
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSpec, DataSplits, load_data
-from mtf_grasp_app.data.partitioning import PartitionSpec, class_counts, shares
+from mtf_grasp_app.data.partitioning import PartitionSpec, RobotShare, class_counts, shares
 from mtf_grasp_app.grasp.devices import resolve_device
 from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.grasp.training import EvalStats, TrainStats, evaluate, train_local
@@ -131,7 +131,7 @@ def _robot_data(spec: DataSpec, partition_spec: PartitionSpec | None, partition_
         # seeds derive from the folder's path instead (stable across runs, unlike a node id).
         seed_id = partition_id if partition_id >= 0 else zlib.crc32(spec.data_dir.encode()) % 2**31
     else:
-        share = shares(data, partition_spec, num_robots)[partition_id]
+        share = _fleet_shares(spec, partition_spec, num_robots, data)[partition_id]
         rows, counts, seed_id = share.rows, share.class_counts, partition_id
     robot_data = RobotData(partition_id, data, rows, counts, GraspDataset(data.test, None, augment=False),
                            seed_id=seed_id)
@@ -162,6 +162,27 @@ def select_device(settings: RunSettings, node_config: Mapping[str, object] | Non
         return resolve_device(settings.device)
     except ValueError as err:
         raise ConfigError("device", str(err)) from None
+
+
+# (spec, partition, n) -> (the data they were computed on, every robot's share)
+_SHARES: dict[tuple[DataSpec, PartitionSpec, int], tuple[DataSplits, tuple[RobotShare, ...]]] = {}
+
+
+def _fleet_shares(spec: DataSpec, partition_spec: PartitionSpec, num_robots: int,
+                  data: DataSplits) -> tuple[RobotShare, ...]:
+    """Every robot's share of ``data``, computed once per process.
+
+    The simulated robots of one actor process each need their own share; partitioning the whole
+    training set again for each of a thousand robots would cost the partition's time a thousand
+    times over. The shares are recomputed when ``load_data`` returns other data for the spec (its
+    memo was cleared).
+    """
+    key = (spec, partition_spec, num_robots)
+    cached = _SHARES.get(key)
+    if cached is None or cached[0] is not data:
+        cached = (data, tuple(shares(data, partition_spec, num_robots)))
+        _SHARES[key] = cached
+    return cached[1]
 
 
 def new_model(settings: RunSettings, seed: int | None = None) -> torch.nn.Module:

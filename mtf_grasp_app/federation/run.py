@@ -91,10 +91,22 @@ def _query_failure(num_reports: int, node_ids: list[int], failures: dict[int, st
     by_reason: dict[str, list[int]] = {}
     for node_id, reason in sorted(failures.items()):
         by_reason.setdefault(reason, []).append(node_id)
-    reasons = "; ".join(f"{reason} (node{'s' if len(n) > 1 else ''} {', '.join(map(str, n))})"
-                        for reason, n in by_reason.items())
+    # most common reason first, each with its count and first few nodes: a fleet's message stays short
+    ordered = sorted(by_reason.items(), key=lambda item: -len(item[1]))
+    reasons = "; ".join(f"{reason} ({_node_list(nodes)})" for reason, nodes in ordered[:5])
+    if len(ordered) > 5:
+        reasons += f"; and {len(ordered) - 5} other reasons ({sum(len(n) for _, n in ordered[5:])} nodes)"
     return (f"only {num_reports} of {len(node_ids)} robots answered the query, min-robots={min_robots}: "
             f"{reasons}")
+
+
+def _node_list(node_ids: list[int], shown: int = 5) -> str:
+    """``node 12``, ``nodes 12, 34`` or, for many, ``900 nodes: 12, 34, 56, 78, 90, …``."""
+    if len(node_ids) == 1:
+        return f"node {node_ids[0]}"
+    if len(node_ids) <= shown:
+        return f"nodes {', '.join(map(str, node_ids))}"
+    return f"{len(node_ids)} nodes: {', '.join(map(str, node_ids[:shown]))}, …"
 
 
 def _ranking_rows(ranking: Ranking, tiers: bool) -> list[dict[str, Any]]:
