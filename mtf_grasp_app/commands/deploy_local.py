@@ -18,8 +18,16 @@ Options mirror what a real fleet needs:
   ``flwr-clientapp`` process per message) or ``process`` (SuperExecs started here as separate
   processes, the layout of ``docker/compose.yml``).
 
-The same class drives the deployment tests (``tests/test_deployment.py``), which also kill a
-robot's SuperNode mid-run.
+* ``database``: the SuperLink's state. Loopback trials keep it in memory (``:flwr-in-memory:``,
+  Flower's own default): with a SQLite file, a SuperLink starved of CPU (load about 8 on 2
+  cores, issue 12) answered ``database is locked`` once Flower's 5 s SQLite busy timeout ran
+  out, and its SuperExec died; in memory there is no file lock to wait for. A file
+  (``--superlink-database PATH``) keeps the state across SuperLink restarts, which a trial does
+  not need. Should an essential process still die, :func:`flwr_run` reports it at once.
+
+The same class drives the deployment tests (``tests/commands/test_deploy_local.py``), which also kill
+a robot's SuperNode mid-run, and the run's own ServerApp runner (a dead run fails at once).
+SIGTERM, SIGINT or SIGHUP stop every process the command started (:func:`stop_on_signals`).
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import logging
 import os
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
@@ -38,22 +47,32 @@ from pathlib import Path
 
 from flwr.common import log
 
-from mtf_grasp_app.commands.options import add_run_config_option, read_run_config_args
 from mtf_grasp_app.commands.flower_processes import (
     APP_DIR,
     CONNECTION,
     FlowerProcesses,
+    FlowerRunError,
+    Interrupted,
+    fix_run_folder,
     flower_env,
     flwr_run,
     free_port,
+    processes_of,
+    recording_the_end,
+    stop_on_signals,
     write_connection,
 )
+from mtf_grasp_app.commands.options import add_run_config_option, read_run_config_args
+from mtf_grasp_app.settings import ConfigError
 
 __all__ = ["CERTS_SCRIPT", "ISOLATIONS", "TlsFiles", "NodeKey", "make_certificates", "make_node_keys",
-           "robot_node_configs", "LocalDeployment", "processes_of", "deploy_local", "configure_parser", "run"]
+           "robot_node_configs", "LocalDeployment", "processes_of", "deploy_local", "configure_parser", "run",
+           "IN_MEMORY_DATABASE"]
 
 CERTS_SCRIPT = APP_DIR / "docker" / "certs.sh"
 ISOLATIONS = ("subprocess", "process")
+#: ``flower-superlink --database`` value of a state kept in memory (Flower's default).
+IN_MEMORY_DATABASE = ":flwr-in-memory:"
 
 
 @dataclass(frozen=True)
@@ -67,8 +86,9 @@ class TlsFiles:
 
 def make_certificates(out_dir: Path, san: str = "DNS:localhost,IP:127.0.0.1", key_alg: str = "ec",
                       script: Path = CERTS_SCRIPT) -> TlsFiles:
-    """Make a CA and a SuperLink certificate for ``san`` with ``docker/certs.sh`` (openssl;
-    ``key_alg`` ``ec`` = ECDSA P-384, or ``rsa``).
+    """Make a CA and a SuperLink certificate for ``san`` with ``docker/certs.sh``.
+
+    The script runs openssl; ``key_alg`` ``ec`` = ECDSA P-384, or ``rsa``.
 
     Raises
     ------
@@ -125,8 +145,11 @@ def make_node_keys(out_dir: Path, names: Sequence[str]) -> list[NodeKey]:
 
 
 def robot_node_configs(num_robots: int, data_dirs: Sequence[Path | str] | None = None) -> list[dict[str, object]]:
-    """Node configs of ``num_robots`` robots: ``partition-id``/``num-partitions`` over the run's
-    dataset, or (``data_dirs``, one per robot) each robot's own folder, keyed by its index."""
+    """Node configs of ``num_robots`` robots.
+
+    ``partition-id``/``num-partitions`` over the run's dataset, or (``data_dirs``, one per robot)
+    each robot's own folder, keyed by its index.
+    """
     if data_dirs is None:
         return [{"partition-id": i, "num-partitions": num_robots} for i in range(num_robots)]
     if len(data_dirs) != num_robots:
@@ -138,24 +161,6 @@ def robot_node_configs(num_robots: int, data_dirs: Sequence[Path | str] | None =
         # partition-id only names the robot (stable key, seeds); its data is the whole folder
         configs.append({"partition-id": i, "data-dir": str(Path(folder).resolve())})
     return configs
-
-
-def processes_of(home: Path) -> list[int]:
-    """PIDs of live processes whose environment has ``FLWR_HOME=home``: everything a
-    :class:`LocalDeployment` started, down to each ``flwr-clientapp``."""
-    marker = f"FLWR_HOME={home}".encode()
-    found = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            environ = (entry / "environ").read_bytes().split(b"\0")
-            state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if marker in environ and state != "Z":
-            found.append(int(entry.name))
-    return found
 
 
 class LocalDeployment:
@@ -180,11 +185,14 @@ class LocalDeployment:
         (Flower's default 1.0).
     startup_timeout : float
         Seconds the robots have to connect (the SuperLink has 60 s to open its port).
+    database : str or Path
+        The SuperLink's ``--database``: :data:`IN_MEMORY_DATABASE` (default), or a SQLite file.
     """
 
     def __init__(self, work_dir: Path, node_configs: Sequence[Mapping[str, object]], tls: bool = False,
                  node_auth: bool = False, isolation: str = "subprocess",
-                 superexec_poll_interval: float | None = None, startup_timeout: float = 120) -> None:
+                 superexec_poll_interval: float | None = None, startup_timeout: float = 120,
+                 database: str | Path = IN_MEMORY_DATABASE) -> None:
         if isolation not in ISOLATIONS:
             raise ValueError(f"isolation must be one of {ISOLATIONS}, got {isolation!r}")
         if node_auth and not tls:
@@ -195,6 +203,7 @@ class LocalDeployment:
         self.node_configs = [dict(c) for c in node_configs]
         self.tls, self.node_auth, self.isolation = tls, node_auth, isolation
         self.startup_timeout = startup_timeout
+        self.database = database
         self.home = self.work_dir / "flwr-home"
         self.env = flower_env(self.home)
         if superexec_poll_interval is not None:
@@ -228,12 +237,13 @@ class LocalDeployment:
         extra = ["--isolation", self.isolation]
         if self.node_auth:
             extra.append("--enable-supernode-auth")
-        self.processes.superlink(self.port, simulation=False, database=self.work_dir / "superlink.db",
-                                 tls=tls_args, extra=extra)
+        self.processes.superlink(self.port, simulation=False, database=self.database, tls=tls_args, extra=extra)
         if self.isolation == "process":
-            self._superexec("superexec-serverapp", self.address, self.certificates.ca_cert if self.certificates else None)
+            ca_cert = self.certificates.ca_cert if self.certificates else None
+            self._superexec("superexec-serverapp", self.address, ca_cert, essential=True)
         if self.node_auth:
-            self.keys = make_node_keys(self.work_dir / "keys", [self.robot_name(i) for i in range(len(self.node_configs))])
+            names = [self.robot_name(i) for i in range(len(self.node_configs))]
+            self.keys = make_node_keys(self.work_dir / "keys", names)
             for key in self.keys:
                 self._flwr(["supernode", "register", str(key.public_key), CONNECTION])
         for index, node_config in enumerate(self.node_configs):
@@ -250,13 +260,15 @@ class LocalDeployment:
                 self._superexec(f"superexec-{index}", f"127.0.0.1:{port}", None)
         self.wait_for_robots(len(self.node_configs))
 
-    def _superexec(self, name: str, runtime_address: str, root_certificates: Path | None) -> None:
+    def _superexec(self, name: str, runtime_address: str, root_certificates: Path | None,
+                   essential: bool = False) -> None:
         command = ["flower-superexec", "--runtime-api-address", runtime_address]
         command += ["--insecure"] if root_certificates is None else ["--root-certificates", str(root_certificates)]
-        self.processes.start(name, command)
+        self.processes.start(name, command, essential=essential)
 
     def _flwr(self, args: Sequence[str], timeout: float = 120) -> str:
-        result = subprocess.run(["flwr", *args], check=False, capture_output=True, text=True, env=self.env, timeout=timeout)
+        result = subprocess.run(["flwr", *args], check=False, capture_output=True, text=True, env=self.env,
+                                timeout=timeout)
         if result.returncode != 0:
             raise RuntimeError(f"flwr {' '.join(args)} failed ({result.returncode}):\n{result.stdout}{result.stderr}")
         return result.stdout
@@ -285,9 +297,15 @@ class LocalDeployment:
 
     # ------------------------------------------------------------------ run
     def run(self, run_config: Mapping[str, object], timeout: float = 7200) -> tuple[int, str]:
-        """``flwr run APP_DIR <connection>``; return the run id and its final status."""
+        """``flwr run APP_DIR <connection>``; return the run id and its final status.
+
+        Raises
+        ------
+        FlowerRunError
+            The SuperLink or the SuperExec running the ServerApp died, or ``timeout`` passed.
+        """
         return flwr_run(self.env, CONNECTION, APP_DIR, dict(run_config), log_path=self.work_dir / "flwr-run.log",
-                        timeout=timeout)
+                        timeout=timeout, watch=self.processes.dead)
 
     def kill_robot(self, index: int) -> None:
         """Kill robot ``index``'s SuperNode and everything it started (SIGKILL: a crash, no goodbye)."""
@@ -308,14 +326,6 @@ class LocalDeployment:
     def stop(self) -> None:
         """Stop every process started here, by PID, and any process left behind with our FLWR_HOME."""
         self.processes.stop()
-        deadline = time.monotonic() + 15
-        while (left := self.pids()) and time.monotonic() < deadline:
-            time.sleep(0.3)
-        for pid in left:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
 
     def __enter__(self) -> LocalDeployment:
         try:
@@ -331,13 +341,22 @@ class LocalDeployment:
 
 def deploy_local(run_config: Mapping[str, object], node_configs: Sequence[Mapping[str, object]],
                  work_dir: Path | None = None, tls: bool = False, node_auth: bool = False,
-                 isolation: str = "subprocess", superexec_poll_interval: float | None = None) -> tuple[str, Path]:
-    """Start a deployment, run the app once, stop everything; return the final status and the
-    work folder (logs)."""
+                 isolation: str = "subprocess", superexec_poll_interval: float | None = None,
+                 database: str | Path = IN_MEMORY_DATABASE) -> tuple[str, Path]:
+    """Start a deployment, run the app once, stop everything; return the final status and the work folder.
+
+    The work folder holds the logs. A stop signal stops every process first, then marks the run
+    ``interrupted`` (:class:`Interrupted` is raised); a run that fails without a word from its
+    ServerApp is marked ``failed``.
+    """
+    run_config, run_dir = fix_run_folder(run_config)
     work_dir = Path(work_dir or tempfile.mkdtemp(prefix="mtf-grasp-deploy-"))
-    with LocalDeployment(work_dir, node_configs, tls, node_auth, isolation, superexec_poll_interval) as deployment:
-        run_id, status = deployment.run(run_config)
-    log(logging.INFO, "Run %d ended %s (logs in %s)", run_id, status, work_dir)
+    with stop_on_signals(), recording_the_end(run_dir) as outcome:
+        with LocalDeployment(work_dir, node_configs, tls, node_auth, isolation, superexec_poll_interval,
+                             database=database) as deployment:
+            run_id, status = deployment.run(run_config)
+        outcome["status"] = status
+    log(logging.INFO, "Run %d ended %s (logs in %s; results in %s)", run_id, status, work_dir, run_dir)
     return status, work_dir
 
 
@@ -355,19 +374,31 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="subprocess: SuperNodes start their SuperExec; process: separate SuperExecs")
     parser.add_argument("--superexec-poll-interval", type=float, default=None, metavar="SECONDS",
                         help="seconds between SuperExec task polls (Flower's default 1.0)")
+    parser.add_argument("--superlink-database", default=IN_MEMORY_DATABASE, metavar="PATH",
+                        help="the SuperLink's state: a SQLite file, or the default :flwr-in-memory: (no file lock "
+                             "for a CPU-starved SuperLink to time out on)")
     parser.add_argument("--work-dir", type=Path, default=None, help="folder for Flower's home, certificates and logs")
 
 
 def run(args: argparse.Namespace) -> int:
     """Deploy, run, stop; exit status 1 unless the run finished completed."""
-    values = read_run_config_args(args.run_config)
     num_robots = len(args.robot_data_dir) if args.robot_data_dir else args.num_robots
-    values.setdefault("min-robots", num_robots)
-    # the ServerApp runs in another process (and folder): make output paths absolute here
-    values["output-dir"] = str(Path(str(values.get("output-dir", "outputs"))).expanduser().resolve())
     configs = robot_node_configs(num_robots, args.robot_data_dir)
-    status, work_dir = deploy_local(values, configs, args.work_dir, tls=args.tls or args.node_auth,
-                                    node_auth=args.node_auth, isolation=args.isolation,
-                                    superexec_poll_interval=args.superexec_poll_interval)
+    try:
+        values = read_run_config_args(args.run_config)
+        values.setdefault("min-robots", num_robots)
+        status, work_dir = deploy_local(values, configs, args.work_dir, tls=args.tls or args.node_auth,
+                                        node_auth=args.node_auth, isolation=args.isolation,
+                                        superexec_poll_interval=args.superexec_poll_interval,
+                                        database=args.superlink_database)
+    except Interrupted as interrupted:
+        print(f"run {interrupted}: every process it started is stopped")
+        return 128 + interrupted.signum
+    except FlowerRunError as error:
+        print(f"run failed: {error}")
+        return 1
+    except ConfigError as error:  # refused before Flower started
+        print(f"mtf-grasp deploy-local: {error}", file=sys.stderr)
+        return 2
     print(f"run status: {status} (Flower logs: {work_dir})")
     return 0 if status == "finished:completed" else 1
