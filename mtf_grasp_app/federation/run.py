@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 from flwr.app import ArrayRecord, ConfigRecord, MetricRecord, RecordDict
@@ -43,11 +44,22 @@ def server_test_set(settings: RunSettings) -> GraspDataset | None:
         data = load_data(settings.data)
     except (OSError, ValueError) as err:
         if settings.data_dir:
-            key = "categories" if settings.categories and "categor" in str(err).lower() else "data-dir"
+            key = "categories" if _blames_categories(settings, str(err)) else "data-dir"
             raise ConfigError(key, str(err)) from err
         log(logging.WARNING, "No server-side test set (%s): the robots evaluate instead", err)
         return None
     return GraspDataset(data.test, None, augment=False)
+
+
+def _blames_categories(settings: RunSettings, message: str) -> bool:
+    """Whether a loader error is about the run config's ``categories`` file, not the dataset folder.
+
+    It is when the message names that file (e.g. a malformed ``z.txt``) or speaks of categories.
+    """
+    if not settings.categories:
+        return False
+    path = Path(settings.categories).expanduser()
+    return "categor" in message.lower() or str(path) in message or str(path.resolve()) in message
 
 
 def preflight(settings: RunSettings, grid: MeteredGrid) -> tuple[GraspDataset | None, list[RobotReport]]:

@@ -146,3 +146,20 @@ def test_a_view_whose_every_grasp_is_off_its_image_is_left_out(tmp_path, caplog)
     with caplog.at_level(logging.WARNING):
         records = read_jacquard(tmp_path)
     assert [r.sample_id for r in records] == ["0_abc"]
+
+
+def test_the_server_blames_a_malformed_z_txt_on_the_categories_key(tiny_synthetic, tmp_path):
+    # a z.txt error names the file and line but never says "categories": the key comes from the path
+    from mtf_grasp_app.client_app import app as client_app
+    from mtf_grasp_app.settings import ConfigError
+    from strategies import LocalGrid
+    from tests.federation.test_reliability import node_configs, run_config, serve
+
+    z_txt = tmp_path / "z.txt"
+    z_txt.write_text("0100 0 red shoe 2\n0101 x blue mug 3\n")
+    config = run_config(tiny_synthetic, tmp_path, "z", categories=str(z_txt))
+    grid = LocalGrid(client_app, node_configs(), config)
+    with pytest.raises(ConfigError) as caught:
+        serve(config, grid)
+    assert caught.value.key == "categories" and f"{z_txt}:2: object id 'x'" in str(caught.value)
+    assert grid.delivered == []
