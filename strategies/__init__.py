@@ -6,6 +6,7 @@
 * :mod:`strategies.aggregation` — FedAvg and FedNova arithmetic on ArrayRecords;
 * :mod:`strategies.protocol` — the message types and keys a ClientApp answers;
 * :mod:`strategies.relay` — the top-level robot's group aggregation, for ClientApps;
+* :mod:`strategies.claims` — the bounds and cross-checks every number a robot reports passes;
 * :mod:`strategies.outcomes` — what happened in each round, as results files record it;
 * :mod:`strategies.errors` — the exceptions raised here;
 * :class:`ScreenedFedAvg`, :class:`ScreenedFedNova` — vanilla strategies with bounded, screened rounds;
@@ -15,6 +16,7 @@ The modules import one another directly, never through this one, so any of them 
 alone.
 """
 
+from .claims import Implausible, ReplyLimits
 from .errors import NotEnoughUpdates
 from .fednova import FedNova
 from .local_grid import LocalGrid
@@ -24,5 +26,5 @@ from .outcomes import GroupOutcome, RoundOutcome
 from .ranking import Ranking, RobotReport, rank_robots
 from .screened import ScreenedFedAvg, ScreenedFedNova
 
-__all__ = ["FedNova", "GroupOutcome", "LocalGrid", "MeteredGrid", "MTFGrasp", "NotEnoughUpdates", "Ranking",
-           "RobotReport", "RoundOutcome", "ScreenedFedAvg", "ScreenedFedNova", "rank_robots"]
+__all__ = ["FedNova", "GroupOutcome", "Implausible", "LocalGrid", "MeteredGrid", "MTFGrasp", "NotEnoughUpdates",
+           "Ranking", "ReplyLimits", "RobotReport", "RoundOutcome", "ScreenedFedAvg", "ScreenedFedNova", "rank_robots"]

@@ -18,28 +18,32 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDic
 from flwr.common import log
 from flwr.serverapp import Grid
 
-from .aggregation import aggregate_updates
+from .aggregation import aggregate_updates, effective_steps
+from .claims import TrainClaim
 from .errors import ProtocolError
 from .metering import array_bytes
 from .outcomes import AggregatedBy, GroupOutcome, RoundOutcome
 from .protocol import (
     AGGREGATION,
     ARRAYS_KEY,
+    CLIP_NORM,
     CONFIG_KEY,
     EPOCHS,
     NORMALISER,
     NUM_EXAMPLES,
     REPLIES,
+    ROBUST,
     SERVER_ROUND,
     TRAIN,
     TRAIN_AGGREGATE,
     TRAIN_GROUP,
     TRAIN_TOP,
+    TRIM_FRACTION,
     handler_decorator,
     member_key,
 )
 from .ranking import natural_key
-from .replies import Update, error_reason, missing_handler, update_from_reply
+from .replies import Update, error_reason, metrics_from_reply, missing_handler, update_from_reply
 
 if TYPE_CHECKING:  # the strategy imports this module; the engine only reads its settings
     from .mtf_grasp import MTFGrasp
@@ -82,7 +86,7 @@ class GroupState:
     * done: ``done`` (with ``result`` None when the group is skipped).
 
     Invariants, which :class:`RoundRun` keeps: ``member_pending``, ``member_updates``,
-    ``own_done`` and ``own_update`` are reset only when a wave starts
+    ``own_done``, ``own_update`` and ``own_claim`` are reset only when a wave starts
     (:meth:`RoundRun.start_group_wave`), and within a wave ``member_pending`` only shrinks and
     ``own_done`` only turns True; ``relay_alive`` only turns False; the group leaves the wave in
     :meth:`RoundRun.finish_group_if_ready` alone, once nothing of the wave is pending; ``done``
@@ -96,6 +100,7 @@ class GroupState:
     seed_normaliser: float = 0.0  # a_top (plus tau_eff of finished inner rounds)
     relay_alive: bool = True  # the top-level robot still serves as sub-server
     own_update: Update | None = None  # relay="server": the top-level robot's e_r update
+    own_claim: tuple[int, float] | None = None  # relay="client": its train.group (num-examples, normaliser)
     own_done: bool = False
     member_updates: dict[int, Update] = field(default_factory=dict)
     member_pending: set[int] = field(default_factory=set)
@@ -136,6 +141,8 @@ class RoundRun:
         self.strategy, self.grid, self.server_round = strategy, grid, server_round
         self.global_arrays, self.config, self.phase_timeout = arrays, config, phase_timeout
         self.key = {r.node_id: r.key for r in strategy.ranking.robots}
+        # what each robot told the ranking: its training replies must carry the same sample count
+        self.reported = {r.node_id: r.num_examples for r in strategy.ranking.robots}
         self.outcome = RoundOutcome(server_round)
         self.started = time.monotonic()
         self.pending: dict[str, Sent] = {}
@@ -234,6 +241,11 @@ class RoundRun:
         cfg = ConfigRecord(dict(self.config))
         cfg[SERVER_ROUND] = self.server_round
         cfg[AGGREGATION] = self.strategy.aggregation
+        if self.strategy.robust is not None:  # the relay must combine its group by the same rule
+            cfg[ROBUST] = self.strategy.robust
+            cfg[TRIM_FRACTION] = self.strategy.trim_fraction
+            if self.strategy.clip_norm is not None:
+                cfg[CLIP_NORM] = self.strategy.clip_norm
         content = RecordDict({CONFIG_KEY: cfg})
         for index, update in enumerate(group.member_updates_in_order()):
             content[member_key(index)] = update.arrays
@@ -256,6 +268,9 @@ class RoundRun:
             [u.num_examples for u in updates],
             [u.normaliser for u in updates],
             self.strategy.aggregation,
+            self.strategy.robust,
+            self.strategy.clip_norm,
+            self.strategy.trim_fraction,
         )
         return Update(group.top, arrays, sum(u.num_examples for u in updates),
                       group.seed_normaliser + tau_eff, MetricRecord())
@@ -273,6 +288,7 @@ class RoundRun:
         group.member_updates = {}
         group.own_done = not group.relay_alive
         group.own_update = None
+        group.own_claim = None
         self.push([i for i in items if i[1] == ReplyKind.MEMBER], group.top, logical=True)
         self.push([i for i in items if i[1] == ReplyKind.OWN], group.top, logical=False)
         self.finish_group_if_ready(group)  # nothing sent: a group of one robot that failed
@@ -313,16 +329,37 @@ class RoundRun:
         if reply is not None and reply.has_error():
             self.stop_if_handler_missing(sent, error_reason(reply))
         if reply is not None:
-            if sent.kind == ReplyKind.OWN and not self.by_server:
-                # train.group replies metrics only: the model stays on the robot until aggregation
-                reason = f"error reply: {error_reason(reply)}" if reply.has_error() else None
-            else:
-                reference = self.global_arrays if sent.kind in (ReplyKind.TOP, ReplyKind.AGGREGATE) else group.seed
-                try:
-                    update = update_from_reply(reply, reference)
-                except ValueError as err:
-                    reason = str(err)
+            limits, claim = self.strategy.limits, self.claim(group, sent)
+            try:
+                if sent.kind == ReplyKind.OWN and not self.by_server:
+                    # train.group replies metrics only: the model stays on the robot until aggregation
+                    group.own_claim = metrics_from_reply(reply, limits, claim)
+                else:
+                    reference = self.global_arrays if sent.kind in (ReplyKind.TOP, ReplyKind.AGGREGATE) else group.seed
+                    update = update_from_reply(reply, reference, limits, claim)
+            except ValueError as err:
+                reason = str(err)
         self._handlers[sent.kind](group, sent, update, reason)
+
+    def claim(self, group: GroupState, sent: Sent) -> TrainClaim:
+        """What the reply to ``sent`` must carry (:mod:`strategies.claims`).
+
+        A robot's own training: the epochs it was asked for and the sample count it reported for
+        the ranking. A relay's group model: the sample count and normaliser of exactly the updates
+        the server forwarded to it (``seed_normaliser + tau_eff``), recomputed here.
+        """
+        if sent.kind != ReplyKind.AGGREGATE:
+            epochs = self.strategy.top_epochs if sent.kind == ReplyKind.TOP else self.strategy.low_epochs
+            return TrainClaim(epochs=epochs, num_examples=self.reported[sent.node_id])
+        if group.own_claim is None:  # cannot happen: train.aggregate leaves after a usable train.group
+            return TrainClaim()
+        members = group.member_updates_in_order()
+        weights = [group.own_claim[0]] + [u.num_examples for u in members]
+        normalisers = [group.own_claim[1]] + [u.normaliser for u in members]
+        if sum(weights) == 0:
+            return TrainClaim(num_examples=0, source="the sum of the updates it aggregates")
+        return TrainClaim(num_examples=sum(weights), source="the sum of the updates it aggregates",
+                          normaliser=group.seed_normaliser + effective_steps(weights, normalisers))
 
     def stop_if_handler_missing(self, sent: Sent, reason: str) -> None:
         """A ClientApp without the handler a message needs fails the same way every round: stop now."""

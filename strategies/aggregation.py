@@ -11,10 +11,35 @@ returns ``x_i`` with its normaliser ``a_i = ||a_i||_1``. With ``p_i = n_i / sum 
 This is a sum, not a normalised mean: dividing by ``sum_i p_i / a_i`` (what a weighted-average
 helper does) would turn ``tau_eff`` into a harmonic mean and shrink the step. With equal ``a_i``
 the update is exactly FedAvg's.
+
+Robust aggregation (opt-in, ``robust=`` of :func:`aggregate_updates`), for a tier in which one
+client may send a poisoned model. Each rule combines the clients' updates ``d_i = x_i - x``
+(FedNova: the normalised updates ``(x_i - x) / a_i``, then scaled by ``tau_eff``):
+
+* ``"clip"`` — norm-bounded updates: every update whose L2 norm exceeds ``C`` is scaled down to
+  ``C``, then the usual weighted mean is taken (Sun, Kairouz, Suresh, McMahan, "Can You Really
+  Backdoor Federated Learning?", 2019). ``C`` is ``clip_norm`` when given, else the median of
+  this aggregation's update norms, a data-driven threshold as in quantile-based adaptive clipping
+  (Andrew, Thakkar, McMahan, Ramaswamy, "Differentially Private Learning with Adaptive Clipping",
+  NeurIPS 2021): fewer than half the clients cannot raise it. Weights stay the sample counts.
+* ``"median"`` — the coordinate-wise median of the updates (Yin, Chen, Ramchandran, Bartlett,
+  "Byzantine-Robust Distributed Learning: Towards Optimal Statistical Rates", ICML 2018).
+* ``"trimmed-mean"`` — the coordinate-wise trimmed mean of the same paper: per coordinate the
+  ``k = ceil(trim_fraction * m)`` largest and smallest of the ``m`` values are dropped (at most
+  ``(m - 1) // 2``, so a group of three keeps its median) and the rest averaged.
+
+The median and the trimmed mean are unweighted: sample counts are what a client claims, and a
+weighted median would hand a client that claims many samples the vote. They tolerate fewer than
+half (median) or ``k`` (trimmed mean) poisoned clients among those aggregated together, so they
+protect a tier only where it has at least three clients. Integer arrays (counters such as
+BatchNorm's ``num_batches_tracked``) take the coordinate-wise median under every robust rule, and
+do not count in the norms of ``"clip"``.
 """
 
 from __future__ import annotations
 
+import io
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -22,12 +47,22 @@ from flwr.app import Array, ArrayRecord
 
 __all__ = [
     "weighted_average",
+    "effective_steps",
     "fednova_aggregate",
     "fednova_normaliser",
     "check_update",
     "aggregate_updates",
     "AGGREGATIONS",
+    "DEFAULT_TRIM_FRACTION",
+    "ROBUST_RULES",
+    "declared_problem",
+    "model_problem",
+    "robust_combine",
 ]
+
+ROBUST_RULES = ("clip", "trimmed-mean", "median")
+DEFAULT_TRIM_FRACTION = 0.2
+_NUMPY_STYPE = "numpy.ndarray"  # flwr.common.constant.SType.NUMPY, the only stype Array.numpy() reads
 
 
 def _as_float64(record: ArrayRecord) -> dict[str, np.ndarray]:
@@ -41,7 +76,8 @@ def _to_record(values: dict[str, np.ndarray], like: ArrayRecord) -> ArrayRecord:
         value = values[key]
         if np.issubdtype(dtype, np.integer):
             value = np.rint(value)
-        out[key] = Array(np.ascontiguousarray(value.astype(dtype)))
+        # reshaped because ascontiguousarray makes a 0-d array (a BatchNorm counter) 1-d
+        out[key] = Array(np.ascontiguousarray(value.astype(dtype)).reshape(tuple(reference.shape)))
     return out
 
 
@@ -52,6 +88,15 @@ def _proportions(weights: Sequence[float]) -> list[float]:
         raise ValueError(f"aggregation weights must be >= 0 with a positive sum, got {list(weights)}")
     total = float(sum(weights))
     return [float(w) / total for w in weights]
+
+
+def effective_steps(weights: Sequence[float], normalisers: Sequence[float]) -> float:
+    """``tau_eff = sum_i p_i a_i`` with ``p_i = w_i / sum w``: the steps an aggregate stands for.
+
+    The same arithmetic as :func:`aggregate_updates`, so a server can recompute what a relay reports.
+    """
+    proportions = _proportions(weights)
+    return float(sum(p * a for p, a in zip(proportions, normalisers, strict=True)))
 
 
 def weighted_average(records: Sequence[ArrayRecord], weights: Sequence[float]) -> ArrayRecord:
@@ -147,11 +192,61 @@ def fednova_normaliser(
     return float(tau)
 
 
-def check_update(reference: ArrayRecord, candidate: ArrayRecord) -> str | None:
+def declared_problem(key: str, reference: Array, candidate: Array) -> str | None:
+    """Why ``candidate`` must not be decoded as an entry like ``reference``, or None.
+
+    Everything here is read without decoding the array: its ``stype``, the shape and dtype its
+    metadata declares, the shape and dtype its ``.npy`` header declares (a header of at most
+    Numpy's 10,000 bytes), and its byte count, which must be the header plus exactly the
+    reference's ``nbytes``. Decoding an entry that passes allocates no more than the reference
+    does, so a header declaring 10^13 floats is refused before any memory is asked for it.
+    """
+    if candidate.stype != _NUMPY_STYPE:
+        return f"array {key!r} has stype {candidate.stype!r}, expected {_NUMPY_STYPE!r}"
+    if tuple(candidate.shape) != tuple(reference.shape):
+        return f"array {key!r} has shape {tuple(candidate.shape)}, expected {tuple(reference.shape)}"
+    if candidate.dtype != reference.dtype:
+        return f"array {key!r} has dtype {candidate.dtype}, expected {reference.dtype}"
+    data = candidate.data
+    if not isinstance(data, bytes | bytearray | memoryview):
+        return f"array {key!r} holds {type(data).__name__}, not bytes"
+    stream = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(stream)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(stream)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
+        else:
+            return f"array {key!r} has .npy format version {version}, expected 1.0 or 2.0"
+    except (ValueError, TypeError, SyntaxError) as err:
+        return f"array {key!r} has no readable .npy header ({str(err).splitlines()[0][:120]})"
+    expected_dtype = np.dtype(reference.dtype)
+    if tuple(shape) != tuple(reference.shape) or dtype != expected_dtype:
+        return (f"array {key!r} declares shape {tuple(shape)} and dtype {dtype} in its .npy header, expected "
+                f"{tuple(reference.shape)} and {expected_dtype}")
+    expected_bytes = stream.tell() + math.prod(reference.shape) * expected_dtype.itemsize
+    if len(data) != expected_bytes:
+        return f"array {key!r} is {len(data)} bytes, expected {expected_bytes}"
+    return None
+
+
+def _values_problem(key: str, values: np.ndarray, max_abs_weight: float | None) -> str | None:
+    if not np.issubdtype(values.dtype, np.floating):
+        return None
+    if not np.isfinite(values).all():
+        return f"array {key!r} holds NaN or Inf"
+    if max_abs_weight is not None and values.size and (largest := float(np.abs(values).max())) > max_abs_weight:
+        return f"array {key!r} holds values up to {largest:.3g}, beyond the bound {max_abs_weight:g}"
+    return None
+
+
+def check_update(reference: ArrayRecord, candidate: ArrayRecord, max_abs_weight: float | None = None) -> str | None:
     """Return why ``candidate`` cannot be aggregated with ``reference``, or None if it can.
 
-    A usable update has exactly the reference's keys, and per key the same shape and dtype, and
-    only finite values.
+    A usable update has exactly the reference's keys, and per key the same stype, shape and dtype
+    (checked before decoding, see :func:`declared_problem`), and only finite floating-point
+    values, of magnitude at most ``max_abs_weight`` when it is given.
     """
     if list(candidate.keys()) != list(reference.keys()):
         missing = sorted(set(reference.keys()) - set(candidate.keys()))
@@ -159,17 +254,120 @@ def check_update(reference: ArrayRecord, candidate: ArrayRecord) -> str | None:
         if missing or extra:
             return f"wrong keys (missing {missing[:3]}, unexpected {extra[:3]})"
     for key, ref in reference.items():
-        ref_np, cand_np = ref.numpy(), candidate[key].numpy()
-        if cand_np.shape != ref_np.shape:
-            return f"array {key!r} has shape {cand_np.shape}, expected {ref_np.shape}"
-        if cand_np.dtype != ref_np.dtype:
-            return f"array {key!r} has dtype {cand_np.dtype}, expected {ref_np.dtype}"
-        if np.issubdtype(cand_np.dtype, np.floating) and not np.isfinite(cand_np).all():
-            return f"array {key!r} holds NaN or Inf"
+        candidate_array = candidate[key]
+        if not isinstance(candidate_array, Array):
+            return f"entry {key!r} is a {type(candidate_array).__name__}, not an Array"
+        if (problem := declared_problem(key, ref, candidate_array)) is not None:
+            return problem
+        if (problem := _values_problem(key, candidate_array.numpy(), max_abs_weight)) is not None:
+            return problem
+    return None
+
+
+def model_problem(model: ArrayRecord, max_abs_weight: float | None = None) -> str | None:
+    """Why a newly aggregated model must not become the global model (NaN, Inf, too large), or None."""
+    for key, array in model.items():
+        if (problem := _values_problem(key, array.numpy(), max_abs_weight)) is not None:
+            return problem
     return None
 
 
 AGGREGATIONS = ("fedavg", "fednova")
+
+
+def _trim_count(num_values: int, trim_fraction: float) -> int:
+    """Values dropped at each end per coordinate: ``ceil(trim_fraction * m)``, keeping at least one."""
+    return min(math.ceil(trim_fraction * num_values), (num_values - 1) // 2)
+
+
+def robust_combine(
+    updates: Sequence[dict[str, np.ndarray]],
+    proportions: Sequence[float],
+    rule: str,
+    float_keys: set[str],
+    clip_norm: float | None = None,
+    trim_fraction: float = DEFAULT_TRIM_FRACTION,
+) -> dict[str, np.ndarray]:
+    """Combine float64 updates by a robust ``rule`` (see the module docstring).
+
+    Parameters
+    ----------
+    updates : sequence of dict of str to ndarray
+        One update per client (``x_i - x``, or FedNova's normalised update), all with the same keys.
+    proportions : sequence of float
+        The clients' weights ``p_i`` (used by ``"clip"`` only).
+    rule : {"clip", "trimmed-mean", "median"}
+        The robust rule.
+    float_keys : set of str
+        The keys of floating-point arrays; other keys take the coordinate-wise median.
+    clip_norm : float, optional
+        ``"clip"``'s threshold; None takes the median of the updates' norms.
+    trim_fraction : float (default: 0.2)
+        ``"trimmed-mean"``'s share of values dropped at each end.
+
+    Returns
+    -------
+    dict of str to ndarray
+        The combined update.
+    """
+    if rule not in ROBUST_RULES:
+        raise ValueError(f"robust must be one of {ROBUST_RULES}, got {rule!r}")
+    if not updates:
+        raise ValueError("nothing to aggregate: no updates")
+    keys = list(updates[0])
+    combined: dict[str, np.ndarray] = {}
+    for key in keys:
+        if key not in float_keys or rule == "median":
+            combined[key] = np.median(np.stack([u[key] for u in updates]), axis=0)
+        elif rule == "trimmed-mean":
+            values = np.sort(np.stack([u[key] for u in updates]), axis=0)
+            k = _trim_count(len(updates), trim_fraction)
+            combined[key] = values[k:len(updates) - k].mean(axis=0)
+    if rule == "clip":
+        norms = [math.sqrt(sum(float(np.sum(u[key] ** 2)) for key in keys if key in float_keys)) for u in updates]
+        bound = float(np.median(norms)) if clip_norm is None else float(clip_norm)
+        scales = [1.0 if norm <= bound else bound / norm for norm in norms]
+        for key in keys:
+            if key in float_keys:
+                combined[key] = sum(p * s * u[key] for u, p, s in zip(updates, proportions, scales, strict=True))
+    return combined
+
+
+def _robust_aggregate(
+    reference: ArrayRecord,
+    records: Sequence[ArrayRecord],
+    weights: Sequence[float],
+    normalisers: Sequence[float],
+    aggregation: str,
+    robust: str,
+    clip_norm: float | None,
+    trim_fraction: float,
+) -> tuple[ArrayRecord, float]:
+    """:func:`aggregate_updates` with a robust rule in place of the weighted sum."""
+    proportions = _proportions(weights)
+    if len(normalisers) != len(records):
+        raise ValueError(f"{len(records)} updates but {len(normalisers)} normalisers")
+    tau_eff = float(sum(p * a for p, a in zip(proportions, normalisers, strict=True)))
+    base = _as_float64(reference)
+    float_keys = {key for key, array in reference.items() if np.issubdtype(np.dtype(array.dtype), np.floating)}
+    deltas = [{key: value - base[key] for key, value in _as_float64(record).items()} for record in records]
+    if aggregation == "fednova":
+        # clients that took no step have no direction: they are left out of the combination, as
+        # their zero term is in FedNova's sum; counters are combined as they are
+        moved = [i for i, a in enumerate(normalisers) if a > 0]
+        if not moved:
+            return _to_record(base, reference), tau_eff
+        scaled = [{key: (d / normalisers[i] if key in float_keys else d) for key, d in deltas[i].items()}
+                  for i in moved]
+        direction = robust_combine(scaled, [proportions[i] for i in moved], robust, float_keys, clip_norm,
+                                   trim_fraction)
+        new = {key: base[key] + (tau_eff * direction[key] if key in float_keys else direction[key]) for key in base}
+    elif aggregation == "fedavg":
+        step = robust_combine(deltas, proportions, robust, float_keys, clip_norm, trim_fraction)
+        new = {key: base[key] + step[key] for key in base}
+    else:
+        raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
+    return _to_record(new, reference), tau_eff
 
 
 def aggregate_updates(
@@ -178,12 +376,20 @@ def aggregate_updates(
     weights: Sequence[float],
     normalisers: Sequence[float],
     aggregation: str,
+    robust: str | None = None,
+    clip_norm: float | None = None,
+    trim_fraction: float = DEFAULT_TRIM_FRACTION,
 ) -> tuple[ArrayRecord, float]:
     """Aggregate models that all started from ``reference``, by FedAvg or FedNova.
 
     Returns the aggregate and the effective number of steps ``tau_eff = sum_i p_i a_i`` it stands
-    for (the same for both rules), which a relaying tier adds to its own steps.
+    for (the same for both rules), which a relaying tier adds to its own steps. ``robust``
+    (``"clip"``, ``"trimmed-mean"`` or ``"median"``, see the module docstring) replaces the
+    weighted sum of the updates by a robust combination; None (the default) is the plain rule.
     """
+    if robust is not None:
+        return _robust_aggregate(reference, records, weights, normalisers, aggregation, robust, clip_norm,
+                                 trim_fraction)
     if aggregation == "fednova":
         return fednova_aggregate(reference, records, weights, normalisers)
     if aggregation == "fedavg":

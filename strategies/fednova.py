@@ -7,7 +7,7 @@ Optimization", NeurIPS 2020.
 from __future__ import annotations
 
 from collections.abc import Iterable
-from logging import INFO
+from logging import INFO, WARNING
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.common import log
@@ -15,7 +15,8 @@ from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords
 
-from .aggregation import fednova_aggregate
+from .aggregation import fednova_aggregate, model_problem
+from .claims import ReplyLimits
 from .replies import Rejection, screen_train_replies
 
 __all__ = ["FedNova"]
@@ -27,14 +28,19 @@ class FedNova(FedAvg):
     Each client reports ``num-examples`` and its normaliser ``||a_i||_1`` as metric
     ``normaliser`` (falling back to ``num-steps``, i.e. plain SGD). The new global model is
     ``x + tau_eff * sum_i p_i (x_i - x) / a_i`` with ``tau_eff = sum_i p_i a_i`` (see
-    :func:`strategies.aggregation.fednova_aggregate`). Replies with wrong keys, shapes, dtypes or
-    non-finite values are rejected and counted in :attr:`last_rejections`.
+    :func:`strategies.aggregation.fednova_aggregate`). Replies with wrong keys, shapes, dtypes,
+    non-finite values or implausible numbers (``limits``, :mod:`strategies.claims`) are rejected
+    and counted in :attr:`last_rejections`; a new model that is not finite is refused
+    (:attr:`last_model_refused`) and the previous one kept.
 
-    All parameters are those of :class:`flwr.serverapp.strategy.FedAvg`.
+    Parameters are those of :class:`flwr.serverapp.strategy.FedAvg`, plus ``limits`` (a
+    :class:`~strategies.claims.ReplyLimits`, default ``ReplyLimits()``).
     """
 
-    def __init__(self, *args, **kwargs) -> None:  # noqa: D107 - same as FedAvg
+    def __init__(self, *args, limits: ReplyLimits | None = None, **kwargs) -> None:  # noqa: D107
         super().__init__(*args, **kwargs)
+        self.limits = limits or ReplyLimits()
+        self.last_model_refused: str | None = None
         self._current_arrays: ArrayRecord | None = None
         self.last_rejections: list[Rejection] = []
         self.last_tau_eff: float | None = None
@@ -57,7 +63,7 @@ class FedNova(FedAvg):
         """Apply the FedNova step to the usable replies."""
         if self._current_arrays is None:
             raise RuntimeError("aggregate_train called before configure_train")
-        updates, self.last_rejections = screen_train_replies(replies, self._current_arrays)
+        updates, self.last_rejections = screen_train_replies(replies, self._current_arrays, self.limits)
         log(
             INFO,
             "aggregate_train: %d usable updates, %d rejected",
@@ -72,6 +78,11 @@ class FedNova(FedAvg):
             [u.num_examples for u in updates],
             [u.normaliser for u in updates],
         )
+        self.last_model_refused = model_problem(arrays, self.limits.max_abs_weight)
+        if self.last_model_refused is not None:
+            log(WARNING, "aggregate_train: the new model is refused (%s); the previous one is kept",
+                self.last_model_refused)
+            return None, None
         metrics = aggregate_metricrecords(
             [RecordDict({"metrics": u.metrics}) for u in updates], self.weighted_by_key
         )

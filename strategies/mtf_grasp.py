@@ -34,6 +34,15 @@ at once: a ClientApp without a handler the run needs (``query``; ``train.top``, 
 and ``train.aggregate`` with ``relay="client"``) raises :class:`~strategies.errors.ProtocolError`
 saying what the handler must reply.
 
+Hostile robots: every number a robot reports is checked before it is trusted (``limits``, see
+:mod:`strategies.claims`): a robot whose ranking report is implausible is left out of the ranking
+(:attr:`MTFGrasp.excluded`), one whose training reply is (a sample count other than its ranking
+report, steps or a normaliser its epochs cannot give, a model whose declared size is not the
+global model's, NaN or huge weights) is that round's failure like any other. A new global model
+that is not finite (or beyond ``limits.max_abs_weight``) is refused: the round is retried, and
+then the previous global model is kept and the round records why (``model-refused``). With
+``robust`` a poisoned model that passes every check is bounded too, at both tiers.
+
 This module holds the strategy; the round engine that drives the messages of one round is in
 :mod:`strategies._rounds` and the per-round records are in :mod:`strategies.outcomes`.
 """
@@ -55,9 +64,10 @@ from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords, log_
 
 from ._checks import check_choice, check_integer, check_real
 from ._rounds import RoundRun, train_message
-from .aggregation import AGGREGATIONS, aggregate_updates
+from .aggregation import AGGREGATIONS, DEFAULT_TRIM_FRACTION, ROBUST_RULES, aggregate_updates, model_problem
+from .claims import ReplyLimits
 from .errors import NotEnoughUpdates, ProtocolError
-from .nodes import evaluate_robots, query_robots, send_and_receive, wait_for_nodes
+from .nodes import evaluate_robots, query_robots, screen_reports, send_and_receive, wait_for_nodes
 from .outcomes import RoundOutcome
 from .protocol import (
     ARRAYS_KEY,
@@ -141,6 +151,21 @@ class MTFGrasp(Strategy):
         ``(list[RecordDict], weighting key) -> MetricRecord`` for the robots' evaluation replies,
         as in Flower's FedAvg; defaults to Flower's ``aggregate_metricrecords`` (the mean
         weighted by ``num-examples``).
+    limits : ReplyLimits, optional
+        The bounds every number a robot reports is held to (:class:`strategies.claims.ReplyLimits`:
+        ``num_classes``, ``max_num_examples``, ``batch_size``, ``momentum``, ``max_abs_weight``);
+        defaults to ``ReplyLimits()``. Give the number of classes, the batch size and the
+        momentum where every robot shares them: the checks are then exact.
+    robust : {None, "clip", "trimmed-mean", "median"} (default: None)
+        Robust aggregation at both tiers (see :mod:`strategies.aggregation`): norm-bounded updates
+        (Sun et al. 2019), coordinate-wise trimmed mean or median (Yin et al., ICML 2018). With
+        ``relay="client"`` the top-level robots aggregate their groups by it too (the
+        ``train.aggregate`` config says so). None is the paper's plain weighted rule.
+    clip_norm : float, optional
+        ``robust="clip"``'s L2 bound of an update; None takes the median of the update norms of
+        each aggregation.
+    trim_fraction : float (default: 0.2)
+        ``robust="trimmed-mean"``'s share of values dropped at each end, in ``[0, 0.5)``.
     """
 
     def __init__(
@@ -166,6 +191,10 @@ class MTFGrasp(Strategy):
         fraction_evaluate: float = 0.0,
         ranking: Ranking | None = None,
         evaluate_metrics_aggr_fn: MetricsAggregation | None = None,
+        limits: ReplyLimits | None = None,
+        robust: str | None = None,
+        clip_norm: float | None = None,
+        trim_fraction: float = DEFAULT_TRIM_FRACTION,
     ) -> None:
         owner = type(self).__name__
         self.num_top = check_integer(owner, "num_top", num_top, 1)
@@ -211,6 +240,15 @@ class MTFGrasp(Strategy):
         if evaluate_metrics_aggr_fn is not None and not callable(evaluate_metrics_aggr_fn):
             raise TypeError(f"{owner}: evaluate_metrics_aggr_fn must be callable, got {evaluate_metrics_aggr_fn!r}")
         self.evaluate_metrics_aggr_fn = evaluate_metrics_aggr_fn or aggregate_metricrecords
+        if limits is not None and not isinstance(limits, ReplyLimits):
+            raise TypeError(f"{owner}: limits must be a strategies.claims.ReplyLimits, got {type(limits).__name__}")
+        self.limits = limits or ReplyLimits()
+        self.robust = None if robust is None else check_choice(owner, "robust", robust, ROBUST_RULES)
+        self.clip_norm = None if clip_norm is None else check_real(owner, "clip_norm", clip_norm, positive=True)
+        self.trim_fraction = check_real(owner, "trim_fraction", trim_fraction, 0.0)
+        if not self.trim_fraction < 0.5:
+            raise ValueError(f"{owner}: trim_fraction must be < 0.5, got {trim_fraction}")
+        self.excluded: dict[str, str] = {}  # robot -> why it was left out of the ranking
         self.history: list[RoundOutcome] = []
         self._current_arrays: ArrayRecord | None = None
         self._ranked = False  # whether this run's robots were ranked (or a restored ranking re-mapped)
@@ -222,8 +260,9 @@ class MTFGrasp(Strategy):
             self.num_top, self.top_epochs, self.low_epochs, self.num_inner_rounds)
         log(INFO, "\t├──> Importance: %.2f·DDS + %.2f·DQS, grouping '%s'",
             self.lambda_dds, self.lambda_dqs, self.grouping)
-        log(INFO, "\t└──> Aggregation: %s at both tiers, groups aggregated on the %s",
-            self.aggregation, "top-level robot" if self.relay == Relay.CLIENT else "server")
+        log(INFO, "\t└──> Aggregation: %s%s at both tiers, groups aggregated on the %s", self.aggregation,
+            "" if self.robust is None else f" ({self.robust})",
+            "top-level robot" if self.relay == Relay.CLIENT else "server")
 
     # ------------------------------------------------------------------ ranking
     def rank(self, grid: Grid, timeout: float, config: ConfigRecord | None = None) -> Ranking:
@@ -236,7 +275,7 @@ class MTFGrasp(Strategy):
         node_ids = wait_for_nodes(grid, self.min_nodes, timeout, patience=self.join_patience)
         failures: dict[int, str] = {}
         reports = query_robots(grid, node_ids, timeout, config, self.key_attribute, self.poll_interval,
-                               failures, strict=True)
+                               failures, strict=True, limits=self.limits)
         if len(reports) < self.min_nodes:
             reasons = "; ".join(f"node {n}: {why}" for n, why in sorted(failures.items()))
             raise NotEnoughUpdates(f"only {len(reports)} of {len(node_ids)} robots answered the ranking query, "
@@ -246,11 +285,17 @@ class MTFGrasp(Strategy):
     def rank_reports(self, reports: Sequence[RobotReport]) -> Ranking:
         """Rank robots from their reports (or re-map a restored ranking onto today's node ids).
 
-        Fewer than ``min_nodes`` reports is an error.
+        Reports whose numbers break ``limits`` are left out and recorded in :attr:`excluded` (robot
+        -> why), with those a :class:`~strategies.nodes.Reports` of :func:`query_robots` already
+        left out. Fewer than ``min_nodes`` reports left is an error.
         """
+        reports, refused = screen_reports(reports, self.limits)
+        self.excluded = {**getattr(reports, "left_out", {}), **refused}
         if len(reports) < self.min_nodes:
+            excluded = f" ({len(self.excluded)} left out: {self.excluded})" if self.excluded else ""
             raise NotEnoughUpdates(
-                f"only {len(reports)} robots answered the ranking query; need at least min_nodes={self.min_nodes}"
+                f"only {len(reports)} robots answered the ranking query{excluded}; need at least "
+                f"min_nodes={self.min_nodes}"
             )
         if self.ranking is not None:
             self.ranking = _remap_ranking(self.ranking, reports)
@@ -298,6 +343,9 @@ class MTFGrasp(Strategy):
             [r.num_examples for r in results],
             [r.normaliser for r in results],
             self.aggregation,
+            self.robust,
+            self.clip_norm,
+            self.trim_fraction,
         )
         metrics = MetricRecord({"num-groups": len(results), "tau-eff": tau_eff,
                                 NUM_EXAMPLES: sum(r.num_examples for r in results)})
@@ -310,7 +358,7 @@ class MTFGrasp(Strategy):
         results = []
         for reply in replies:
             try:
-                results.append(update_from_reply(reply, self._current_arrays))
+                results.append(update_from_reply(reply, self._current_arrays, self.limits))
             except ValueError as err:
                 log(WARNING, "Group model of node %d rejected: %s", reply.metadata.src_node_id, err)
         return self.aggregate_groups(server_round, results)
@@ -445,23 +493,37 @@ class MTFGrasp(Strategy):
 
         A round falls short with fewer than ``min_updates`` usable updates, or when a whole tier's
         updates were lost (every top-level robot, or every low-level robot, failed): the global
-        model would then silently be one tier's.
+        model would then silently be one tier's. A round whose new global model is refused
+        (:func:`strategies.aggregation.model_problem`) is retried too; when each attempt's is, the
+        previous global model is kept and ``outcome.model_refused`` says why.
         """
         failed_attempts: list[dict[str, object]] = []
+        refused: str | None = None
         for attempt in range(1, self.max_round_retries + 2):
             new_arrays, outcome = self.run_round(grid, server_round, arrays, config, timeout)
             outcome.attempts, outcome.failed_attempts = attempt, failed_attempts
             lost = outcome.lost_tiers()
-            if new_arrays is not None and outcome.num_updates >= self.min_updates and not lost:
+            refused = None if new_arrays is None else model_problem(new_arrays, self.limits.max_abs_weight)
+            if new_arrays is not None and outcome.num_updates >= self.min_updates and not lost and refused is None:
                 return new_arrays, outcome
             if lost:
                 log(WARNING, "Round %d attempt %d: every %s-level robot's update was lost", server_round,
                     attempt, " and every ".join(lost))
+            elif refused is not None:
+                log(WARNING, "Round %d attempt %d: the new global model is refused: %s", server_round, attempt,
+                    refused)
             else:
                 log(WARNING, "Round %d attempt %d: %d usable updates (minimum %d)", server_round,
                     attempt, outcome.num_updates, self.min_updates)
-            failed_attempts = [*failed_attempts, {"updates": outcome.num_updates, "failures": outcome.failures}]
+            failed = {"updates": outcome.num_updates, "failures": outcome.failures}
+            failed_attempts = [*failed_attempts, failed if refused is None else {**failed, "model-refused": refused}]
         attempts = self.max_round_retries + 1
+        if new_arrays is not None and outcome.num_updates >= self.min_updates and not lost:
+            # enough updates, but every attempt's aggregate was unusable: keep the model we have
+            outcome.model_refused = refused
+            log(WARNING, "Round %d: the new global model was refused in each of %d attempts (%s): the previous "
+                "global model is kept", server_round, attempts, refused)
+            return arrays, outcome
         if new_arrays is not None and outcome.num_updates >= self.min_updates:
             raise NotEnoughUpdates(
                 f"round {server_round}: every {' and every '.join(lost)}-level robot's update was lost in "

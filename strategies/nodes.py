@@ -15,12 +15,39 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDic
 from flwr.common import log
 from flwr.serverapp import Grid
 
+from .claims import Implausible, ReplyLimits, check_report
 from .errors import ProtocolError
 from .protocol import ARRAYS_KEY, CONFIG_KEY, DDS, EVALUATE, NUM_EXAMPLES, QUERY, REPLIES, handler_decorator
 from .ranking import RobotReport
 from .replies import error_reason, missing_handler
 
-__all__ = ["wait_for_nodes", "send_and_receive", "parse_report", "query_robots", "evaluate_robots"]
+_KEY_CHARS = 64  # a robot key longer than this is cut in logs and exclusions
+
+__all__ = ["RefusedReport", "Reports", "evaluate_robots", "parse_report", "query_robots", "screen_reports",
+           "send_and_receive", "wait_for_nodes"]
+
+
+class RefusedReport(Implausible):
+    """A ranking report whose numbers are implausible; ``robot`` is the key it gave."""
+
+    def __init__(self, robot: str, message: str) -> None:
+        super().__init__(message)
+        self.robot = robot
+
+
+class Reports(list[RobotReport]):
+    """The reports a query gathered, and the robots it left out.
+
+    A plain list of :class:`~strategies.ranking.RobotReport` (any code that takes a list takes
+    it), plus ``left_out``: robot -> why its report was refused (robot named by its key when its
+    reply carried one, else ``"node <id>"``). Robots that erred or stayed silent are in the
+    ``failures`` of :func:`query_robots`; ``left_out`` holds those whose numbers were implausible
+    (:mod:`strategies.claims`), which a ranking records as excluded.
+    """
+
+    def __init__(self, reports: Sequence[RobotReport] = (), left_out: Mapping[str, str] | None = None) -> None:
+        super().__init__(reports)
+        self.left_out: dict[str, str] = dict(left_out or {})
 
 
 def wait_for_nodes(grid: Grid, num_nodes: int, timeout: float, poll_interval: float = 1.0,
@@ -97,11 +124,15 @@ def send_and_receive(grid: Grid, messages: Sequence[Message], timeout: float,
     return replies
 
 
-def parse_report(reply: Message, key_attribute: str = "partition-id") -> RobotReport:
+def parse_report(reply: Message, key_attribute: str = "partition-id",
+                 limits: ReplyLimits | None = None) -> RobotReport:
     """Read a ``query`` reply; raise ValueError when it failed or lacks ``num-examples``/``dds``.
 
-    Extra numeric metrics and every ConfigRecord value become the robot's attributes; the robot's
-    key is its ``key_attribute`` (else its node id).
+    The two numbers must pass :func:`strategies.claims.check_report` (``limits``, default
+    :class:`~strategies.claims.ReplyLimits`); one that does not raises
+    :class:`~strategies.claims.Implausible` naming the robot and the number. Extra numeric metrics
+    and every ConfigRecord value become the robot's attributes; the robot's key is its
+    ``key_attribute`` (else its node id).
     """
     node_id = reply.metadata.src_node_id
     if reply.has_error():
@@ -116,38 +147,65 @@ def parse_report(reply: Message, key_attribute: str = "partition-id") -> RobotRe
     for k, v in metrics.items():
         if k not in (NUM_EXAMPLES, DDS) and isinstance(v, int | float):
             attributes.setdefault(k, v)
-    return RobotReport(
-        node_id=node_id,
-        key=str(attributes.get(key_attribute, node_id)),
-        num_examples=int(metrics[NUM_EXAMPLES]),
-        dds=float(metrics[DDS]),
-        attributes=attributes,
-    )
+    key = str(attributes.get(key_attribute, node_id))[:_KEY_CHARS]
+    try:
+        num_examples, dds = check_report(metrics[NUM_EXAMPLES], metrics[DDS], limits or ReplyLimits())
+    except Implausible as err:
+        raise RefusedReport(key, f"robot {key} (node {node_id}) refused from the ranking: {err}") from None
+    return RobotReport(node_id=node_id, key=key, num_examples=num_examples, dds=dds, attributes=attributes)
+
+
+def screen_reports(reports: Sequence[RobotReport],
+                   limits: ReplyLimits | None = None) -> tuple[Reports, dict[str, str]]:
+    """Split reports into those that pass :func:`strategies.claims.check_report` and the refused.
+
+    Returns the kept reports (a :class:`Reports` keeping ``reports``' own ``left_out``) and robot
+    key -> why its report was refused. Reports that :func:`query_robots` built passed already;
+    this is for reports built elsewhere, and for stricter ``limits``.
+    """
+    limits = limits or ReplyLimits()
+    kept = Reports(left_out=getattr(reports, "left_out", None))
+    refused: dict[str, str] = {}
+    for report in reports:
+        try:
+            check_report(report.num_examples, report.dds, limits)
+        except Implausible as err:
+            refused[report.key] = f"robot {report.key} (node {report.node_id}) refused from the ranking: {err}"
+            log(WARNING, "Robot left out: %s", refused[report.key])
+            continue
+        kept.append(report)
+    return kept, refused
 
 
 def query_robots(grid: Grid, node_ids: Sequence[int], timeout: float, config: ConfigRecord | None = None,
                  key_attribute: str = "partition-id", poll_interval: float = 0.2,
-                 failures: dict[int, str] | None = None, strict: bool = False) -> list[RobotReport]:
-    """Ask robots for their DDS and sample count; robots that fail or stay silent are left out.
+                 failures: dict[int, str] | None = None, strict: bool = False,
+                 limits: ReplyLimits | None = None) -> Reports:
+    """Ask robots for their DDS and sample count; robots that fail, stay silent or lie are left out.
 
     ``failures``, when given, receives node id -> why that robot was left out (its error reply,
     e.g. a dataset it cannot read, or its silence), so a caller can stop with the robots' reasons.
     With ``strict``, a ClientApp without a ``query`` handler, or one whose reply lacks
     ``num-examples`` or ``dds``, raises one :class:`~strategies.errors.ProtocolError` for all
-    such nodes instead: no retry or longer wait could make that run succeed.
+    such nodes instead: no retry or longer wait could make that run succeed. A report whose
+    numbers break ``limits`` (:mod:`strategies.claims`) is never a protocol error: that robot is
+    left out, named in the result's ``left_out`` and in ``failures``, and the others are ranked.
     """
     failures = {} if failures is None else failures
     messages = [
         Message(RecordDict({CONFIG_KEY: ConfigRecord(dict(config or {}))}), dst_node_id=n, message_type=QUERY)
         for n in node_ids
     ]
-    reports = []
+    reports = Reports()
     no_handler: list[int] = []
     malformed: dict[int, str] = {}
     for reply in send_and_receive(grid, messages, timeout, poll_interval):
         node_id = reply.metadata.src_node_id
         try:
-            reports.append(parse_report(reply, key_attribute))
+            reports.append(parse_report(reply, key_attribute, limits))
+        except RefusedReport as err:
+            failures[node_id] = reports.left_out[err.robot] = str(err)
+            log(WARNING, "Robot left out: %s", err)
         except ValueError as err:
             failures[node_id] = error_reason(reply) if reply.has_error() else str(err)
             if reply.has_error() and missing_handler(failures[node_id]) == QUERY:

@@ -17,7 +17,7 @@ __all__ = ["AggregatedBy", "GroupOutcome", "RoundOutcome", "Traffic", "results_d
 
 # Fields whose results-file key is not their kebab-case name, and fields results files leave out.
 _RENAMED = {"server_round": "round", "traffic": "bytes"}
-_NOT_RECORDED = frozenset({"train_metrics"})
+_NOT_RECORDED = frozenset({"train_metrics", "model_refused"})  # the latter only when set
 
 
 def results_key(name: str) -> str:
@@ -81,6 +81,8 @@ class RoundOutcome:
     traffic: Traffic = field(default_factory=Traffic)
     groups: list[GroupOutcome] = field(default_factory=list)
     train_metrics: MetricRecord | None = None  # also in Flower's Result; not in results files
+    # why the round's new global model was refused (NaN, Inf, too large) and the previous one kept
+    model_refused: str | None = None
 
     @property
     def num_updates(self) -> int:
@@ -117,5 +119,6 @@ class RoundOutcome:
         return lost
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain dict for results files (``failures`` gathered from the groups)."""
-        return {**results_dict(self), "failures": self.failures}
+        """Plain dict for results files (``failures`` gathered from the groups; ``model-refused`` when set)."""
+        refused = {} if self.model_refused is None else {results_key("model_refused"): self.model_refused}
+        return {**results_dict(self), "failures": self.failures, **refused}

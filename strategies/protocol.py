@@ -17,7 +17,9 @@ message type              ClientApp's job
                           model is sent), keep the result, reply metrics only
 ``train.aggregate``       aggregate the kept own model with the members' models carried in the
                           message (``member-<k>`` ArrayRecords, ``member-<k>`` MetricRecords) by
-                          ``config["aggregation"]`` ("fedavg" or "fednova"), reply the group model
+                          ``config["aggregation"]`` ("fedavg" or "fednova") and, when present,
+                          the robust rule ``config["robust"]`` (with ``clip-norm``,
+                          ``trim-fraction``), reply the group model
 ``evaluate``              evaluate ``arrays`` (or the robot's last local model when
                           ``config["model"] == "local"``), reply ``accuracy``, ``loss``,
                           ``num-examples``
@@ -38,6 +40,9 @@ __all__ = [
     "SERVER_ROUND",
     "ROUND_OFFSET",
     "AGGREGATION",
+    "ROBUST",
+    "CLIP_NORM",
+    "TRIM_FRACTION",
     "QUERY",
     "TRAIN",
     "TRAIN_TOP",
@@ -63,6 +68,10 @@ EPOCHS = "local-epochs"
 SERVER_ROUND = "server-round"
 ROUND_OFFSET = "round-offset"  # added to server-round by robots when a resumed run restarts counting
 AGGREGATION = "aggregation"
+# train.aggregate only, and only with a robust rule: the relay combines its group by it too
+ROBUST = "robust"
+CLIP_NORM = "clip-norm"
+TRIM_FRACTION = "trim-fraction"
 
 # Message types
 QUERY = "query"

@@ -14,23 +14,29 @@ is where the models wait.
 
 from __future__ import annotations
 
+import math
+
 from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 
-from .aggregation import aggregate_updates, check_update
+from .aggregation import DEFAULT_TRIM_FRACTION, ROBUST_RULES, aggregate_updates, check_update
+from .claims import reported_count, reported_real
 from .protocol import (
     AGGREGATION,
     ARRAYS_KEY,
+    CLIP_NORM,
     CONFIG_KEY,
     EPOCHS,
     METRICS_KEY,
     NORMALISER,
     NUM_EXAMPLES,
     NUM_STEPS,
+    ROBUST,
+    TRIM_FRACTION,
     member_key,
 )
 
 __all__ = ["aggregate_group", "aggregate_reply", "keep_own", "keep_seed", "kept_seed", "local_epochs",
-           "read_member_updates"]
+           "read_member_updates", "robust_rule"]
 
 # context.state keys of the relay: the seed (train.top) and the robot's own continued model (train.group)
 SEED, OWN = "mtf-seed", "mtf-own"
@@ -109,9 +115,30 @@ def read_member_updates(content: RecordDict) -> list[tuple[ArrayRecord, int, flo
         metrics = content[member_key(index) + "-metrics"]
         if not isinstance(arrays, ArrayRecord) or not isinstance(metrics, MetricRecord):
             raise ValueError(f"malformed member record {member_key(index)!r}")
-        members.append((arrays, int(metrics[NUM_EXAMPLES]), float(metrics[NORMALISER])))
+        # the server checked these numbers; checking again costs nothing and keeps a NaN or an
+        # infinite weight out of this robot's arithmetic whoever sent the message
+        members.append((arrays, reported_count(NUM_EXAMPLES, metrics.get(NUM_EXAMPLES), math.inf),
+                        reported_real(NORMALISER, metrics.get(NORMALISER), 0.0, math.inf)))
         index += 1
     return members
+
+
+def robust_rule(content: RecordDict) -> tuple[str | None, float | None, float]:
+    """The robust rule a ``train.aggregate`` message asks for: ``(robust, clip_norm, trim_fraction)``.
+
+    ``(None, None, 0.2)`` when its config names none (the plain rule). An unknown rule is a
+    ValueError: aggregating a group by another rule than the strategy's would go unnoticed.
+    """
+    config = content.config_records.get(CONFIG_KEY)
+    if config is None or ROBUST not in config:
+        return None, None, DEFAULT_TRIM_FRACTION
+    robust = config[ROBUST]
+    if robust not in ROBUST_RULES:
+        raise ValueError(f"config {ROBUST!r} must be one of {ROBUST_RULES}, got {robust!r}")
+    clip_norm = config.get(CLIP_NORM)
+    trim_fraction = config.get(TRIM_FRACTION, DEFAULT_TRIM_FRACTION)
+    return (str(robust), None if clip_norm is None else reported_real(CLIP_NORM, clip_norm, 0.0, math.inf),
+            reported_real(TRIM_FRACTION, trim_fraction, 0.0, 0.5))
 
 
 def aggregate_group(
@@ -127,8 +154,11 @@ def aggregate_group(
 
     Returns the group model and the reply metrics: the group's ``num-examples`` and its
     ``normaliser`` ``seed_normaliser + tau_eff`` (the relayed model's effective steps from the
-    global model; see :mod:`strategies.mtf_grasp`).
+    global model; see :mod:`strategies.mtf_grasp`). The message's config says whether a robust
+    rule replaces the weighted sum (:func:`robust_rule`), as the strategy's ``robust`` does on the
+    server.
     """
+    robust, clip_norm, trim_fraction = robust_rule(content)
     members = read_member_updates(content)
     for arrays, _, _ in members:
         if (problem := check_update(seed, arrays)) is not None:
@@ -136,7 +166,8 @@ def aggregate_group(
     records = [own] + [m[0] for m in members]
     weights = [own_num_examples] + [m[1] for m in members]
     normalisers = [own_normaliser] + [m[2] for m in members]
-    group_model, tau_eff = aggregate_updates(seed, records, weights, normalisers, aggregation)
+    group_model, tau_eff = aggregate_updates(seed, records, weights, normalisers, aggregation, robust, clip_norm,
+                                             trim_fraction)
     metrics = MetricRecord(
         {
             NUM_EXAMPLES: int(sum(weights)),

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from logging import WARNING
 
@@ -11,9 +11,10 @@ from flwr.app import ArrayRecord, Message, MetricRecord
 from flwr.common import log
 
 from .aggregation import check_update
-from .protocol import NORMALISER, NUM_EXAMPLES, NUM_STEPS
+from .claims import ReplyLimits, TrainClaim, check_train_metrics
 
-__all__ = ["Update", "Rejection", "error_reason", "missing_handler", "screen_train_replies", "update_from_reply"]
+__all__ = ["Update", "Rejection", "error_reason", "metrics_from_reply", "missing_handler", "screen_train_replies",
+           "update_from_reply"]
 
 # Flower's SuperNode and simulation engine report a ClientApp's exception as
 # "<class 'TYPE'>:<'TEXT'>"; under Ray, TEXT is a traceback ending in "Message: <the exception's text>".
@@ -78,32 +79,45 @@ def missing_handler(reason: str) -> str | None:
     return category if action == _DEFAULT_ACTION else f"{category}.{action}"
 
 
-def update_from_reply(reply: Message, reference: ArrayRecord | None) -> Update:
+def update_from_reply(reply: Message, reference: ArrayRecord | None, limits: ReplyLimits | None = None,
+                      claim: TrainClaim | None = None) -> Update:
     """Read one training reply; raise ValueError saying what is wrong with it.
 
-    ``normaliser`` falls back to ``num-steps`` (plain SGD) and then to 1.
+    Its scalars pass :func:`strategies.claims.check_train_metrics` (``limits``, default
+    :class:`~strategies.claims.ReplyLimits`; ``claim``, what the server expects of this reply);
+    ``normaliser`` falls back to ``num-steps`` (plain SGD) and then to 1. Its model must match
+    ``reference`` (keys, stype, shapes, dtypes, checked before decoding; finite values within
+    ``limits.max_abs_weight``); None skips that check.
     """
     if reply.has_error():
         raise ValueError(f"error reply: {error_reason(reply)}")
+    limits = limits or ReplyLimits()
     content = reply.content
     arrays = _single(content.array_records, "ArrayRecord")
     metrics = _single(content.metric_records, "MetricRecord")
     assert isinstance(arrays, ArrayRecord) and isinstance(metrics, MetricRecord)
-    if NUM_EXAMPLES not in metrics:
-        raise ValueError(f"metric {NUM_EXAMPLES!r} missing")
-    num_examples = metrics[NUM_EXAMPLES]
-    if not isinstance(num_examples, int | float) or num_examples < 0:
-        raise ValueError(f"metric {NUM_EXAMPLES!r} must be a number >= 0, got {num_examples!r}")
-    normaliser = metrics.get(NORMALISER, metrics.get(NUM_STEPS, 1))
-    if not isinstance(normaliser, int | float) or normaliser < 0 or normaliser != normaliser:
-        raise ValueError(f"metric {NORMALISER!r} must be a number >= 0, got {normaliser!r}")
-    if reference is not None and (problem := check_update(reference, arrays)) is not None:
+    num_examples, normaliser = check_train_metrics(metrics, limits, claim)
+    if reference is not None and (problem := check_update(reference, arrays, limits.max_abs_weight)) is not None:
         raise ValueError(problem)
-    return Update(reply.metadata.src_node_id, arrays, int(num_examples), float(normaliser), metrics)
+    return Update(reply.metadata.src_node_id, arrays, num_examples, normaliser, metrics)
+
+
+def metrics_from_reply(reply: Message, limits: ReplyLimits | None = None,
+                       claim: TrainClaim | None = None) -> tuple[int, float]:
+    """A metrics-only training reply's checked ``(num-examples, normaliser)`` (``train.group``).
+
+    Raises ValueError as :func:`update_from_reply` does.
+    """
+    if reply.has_error():
+        raise ValueError(f"error reply: {error_reason(reply)}")
+    metrics = _single(reply.content.metric_records, "MetricRecord")
+    assert isinstance(metrics, MetricRecord)
+    return check_train_metrics(metrics, limits or ReplyLimits(), claim)
 
 
 def screen_train_replies(
-    replies: Iterable[Message], reference: ArrayRecord | None
+    replies: Iterable[Message], reference: ArrayRecord | None, limits: ReplyLimits | None = None,
+    claims: Mapping[int, TrainClaim] | None = None,
 ) -> tuple[list[Update], list[Rejection]]:
     """Split replies into usable updates and rejections (each rejection is logged).
 
@@ -114,12 +128,17 @@ def screen_train_replies(
     reference : ArrayRecord or None
         The model the clients started from: updates must match its keys, shapes and dtypes and
         be finite. None skips that check.
+    limits : ReplyLimits, optional
+        The bounds of :mod:`strategies.claims` (default: its defaults).
+    claims : mapping of int to TrainClaim, optional
+        Node id -> what the server expects of that node's reply (e.g. its ranking report).
     """
     updates: list[Update] = []
     rejections: list[Rejection] = []
     for reply in replies:
         try:
-            updates.append(update_from_reply(reply, reference))
+            claim = (claims or {}).get(reply.metadata.src_node_id)
+            updates.append(update_from_reply(reply, reference, limits, claim))
         except ValueError as err:
             rejection = Rejection(reply.metadata.src_node_id, str(err))
             log(WARNING, "Update of node %d rejected: %s", rejection.node_id, rejection.reason)
