@@ -117,14 +117,16 @@ def _train(message: Message, context: Context, action: str, start: ArrayRecord,
     """The one training recipe of every handler: the message's epochs from ``start`` on this robot's data.
 
     Returns the model to reply with (NaN under an injected ``nan`` fault) and its metrics; the honest
-    model is kept as the robot's last local model.
+    model is kept as the robot's last local model when the run evaluates those (``evaluate-robots``):
+    a thousand simulated robots' models would otherwise sit in their node states for nothing.
     """
     settings, robot = _robot(context)
     nan = _inject(settings, robot, message, action)
     epochs = int(_config(message)[EPOCHS])
     update = train_robot(settings, robot, start, epochs, _round(message), phase,
                          select_device(settings, context.node_config))
-    context.state[LOCAL] = update.arrays
+    if settings.evaluate_robots:
+        context.state[LOCAL] = update.arrays
     log(logging.INFO, "Robot %d %s round %d: %d epochs, %d steps, loss %.4f, %.1fs", robot.partition_id, action,
         _round(message), epochs, update.stats.num_steps, update.stats.loss, update.stats.seconds)
     return (_poisoned(update.arrays) if nan else update.arrays), _train_metrics(robot, update)
@@ -207,7 +209,8 @@ def evaluate(message: Message, context: Context) -> Message:
     _inject(settings, robot, message, "evaluate")
     if str(_config(message).get("model", "")) == "local":
         if LOCAL not in context.state:
-            raise RuntimeError("this robot has not trained yet: no local model to evaluate")
+            raise RuntimeError("no local model to evaluate: this robot has not trained yet, or the run "
+                               "config has evaluate-robots = false (then no robot keeps its local model)")
         arrays = context.state[LOCAL]
     else:
         arrays = message.content[ARRAYS_KEY]

@@ -61,3 +61,33 @@ def test_robots_of_one_process_load_prepare_and_partition_once(tiny_synthetic, m
     robot._robot_data.cache_clear()
     robot.load_robot_data(settings, {"partition-id": 0, "num-partitions": 12})
     assert calls == {"prepare": 2, "shares": 2}
+
+
+# ---------------------------------------------------------------------------- per-node state
+def test_a_robot_keeps_its_local_model_only_when_the_run_evaluates_it(tiny_synthetic) -> None:
+    from flwr.app import ArrayRecord, ConfigRecord, Message, RecordDict
+
+    from mtf_grasp_app.client_app import LOCAL
+    from mtf_grasp_app.client_app import app as client_app
+    from mtf_grasp_app.federation.robot import new_model
+    from mtf_grasp_app.settings import load_settings
+    from strategies import LocalGrid
+    from strategies.nodes import evaluate_robots, send_and_receive
+    from strategies.protocol import ARRAYS_KEY, CONFIG_KEY, EPOCHS, TRAIN
+
+    for keep in (True, False):
+        config = {"data-dir": str(tiny_synthetic), "image-size": 32, "min-robots": 2, "num-top": 1,
+                  "evaluate-robots": keep}
+        grid = LocalGrid(client_app, {7: {"partition-id": 0, "num-partitions": 2},
+                                      8: {"partition-id": 1, "num-partitions": 2}}, config)
+        arrays = ArrayRecord(new_model(load_settings(config)).state_dict())
+        message = Message(RecordDict({ARRAYS_KEY: arrays, CONFIG_KEY: ConfigRecord({EPOCHS: 1})}),
+                          dst_node_id=7, message_type=TRAIN)
+        (reply,) = send_and_receive(grid, [message], timeout=120)
+        assert not reply.has_error()
+        assert (LOCAL in grid.contexts[7].state) is keep
+        result = evaluate_robots(grid, {7: "0"}, 60, ConfigRecord({"model": "local"}))["0"]
+        if keep:
+            assert 0.0 <= float(result["accuracy"]) <= 1.0
+        else:
+            assert "evaluate-robots = false" in result
