@@ -21,6 +21,8 @@ from mtf_grasp_app.data.synthetic import DEFAULT_IMAGES, MAX_IMAGES
 from mtf_grasp_app.grasp.devices import check_device_name
 from mtf_grasp_app.grasp.models import MODEL_NAMES
 from mtf_grasp_app.grasp.optim import OPTIMIZERS
+from strategies.aggregation import ROBUST_RULES
+from strategies.claims import DEFAULT_MAX_NUM_EXAMPLES
 from strategies.mtf_grasp import RELAYS
 from strategies.ranking import GROUPINGS
 
@@ -39,6 +41,7 @@ CHOICES = {
     "relay": RELAYS,
     "grouping": GROUPINGS,
     "evaluation": EVALUATIONS,
+    "robust_aggregation": ("none", *ROBUST_RULES),
 }
 
 
@@ -94,6 +97,9 @@ class RunSettings:
     resume_from: str = ""
     min_robots: int = 7
     min_updates: int = 1
+    max_num_examples: int = DEFAULT_MAX_NUM_EXAMPLES
+    robust_aggregation: str = "none"
+    clip_norm: float = 0.0
     node_timeout: float = 120.0
     phase_timeout: float = 1800.0
     evaluate_robots: bool = True
@@ -104,6 +110,11 @@ class RunSettings:
     def is_mtf(self) -> bool:
         """Whether the strategy is one of the two multi-tier ones."""
         return self.strategy.startswith("mtf-")
+
+    @property
+    def robust(self) -> str | None:
+        """The strategies' ``robust`` rule: None for ``robust-aggregation = "none"``."""
+        return None if self.robust_aggregation == "none" else self.robust_aggregation
 
     @property
     def aggregation(self) -> str:
@@ -244,6 +255,13 @@ def _check(s: RunSettings) -> None:
         raise ConfigError("device", str(err)) from None
     if s.grouping == "attribute" and not s.group_attribute:
         raise ConfigError("group-attribute", "grouping 'attribute' needs a node attribute name")
+    if s.max_num_examples < 1:
+        raise ConfigError("max-num-examples", f"must be >= 1, got {s.max_num_examples}")
+    if s.clip_norm < 0:
+        raise ConfigError("clip-norm", f"must be >= 0 (0: the median of the update norms), got {s.clip_norm}")
+    if s.clip_norm and s.robust_aggregation != "clip":
+        raise ConfigError("clip-norm", f"only applies with robust-aggregation = \"clip\", got "
+                                       f"{s.robust_aggregation!r}")
     for key in ("node_timeout", "phase_timeout"):
         if getattr(s, key) <= 0:
             raise ConfigError(key.replace("_", "-"), f"must be > 0, got {getattr(s, key)}")

@@ -22,15 +22,31 @@ from mtf_grasp_app.federation.faults import parse_faults
 from mtf_grasp_app.federation.results import RunRecorder
 from mtf_grasp_app.federation.robot import evaluate_arrays, select_device
 from mtf_grasp_app.settings import ConfigError, RunSettings
+from strategies.claims import ReplyLimits
 from strategies.errors import NotEnoughUpdates
 from strategies.metering import MeteredGrid
 from strategies.mtf_grasp import MTFGrasp
-from strategies.nodes import evaluate_robots, query_robots, wait_for_nodes
+from strategies.nodes import evaluate_robots, query_robots, screen_reports, wait_for_nodes
 from strategies.protocol import EPOCHS, NUM_EXAMPLES, ROUND_OFFSET
 from strategies.ranking import Ranking, RobotReport, natural_key, rank_robots
 from strategies.screened import ScreenedFedAvg, ScreenedFedNova
 
-__all__ = ["ServerRun", "final_evaluation", "preflight", "run_mtf", "run_vanilla"]
+__all__ = ["ServerRun", "final_evaluation", "preflight", "reply_limits", "run_mtf", "run_vanilla"]
+
+
+def reply_limits(settings: RunSettings, with_dataset: bool) -> ReplyLimits:
+    """What a robot's reports are held to (:mod:`strategies.claims`): exact where the run config knows.
+
+    Every robot trains with the run's ``batch-size`` and momentum (0 unless ``optimizer = "sgd"``,
+    as :func:`~mtf_grasp_app.federation.robot.train_robot` computes its normaliser), so the step
+    count and the FedNova normaliser of each reply are checked exactly. The number of classes is
+    that of the dataset when the server holds it (``with_dataset``; the robots hold shares of it),
+    else the strategies' default bound.
+    """
+    momentum = settings.momentum if settings.optimizer == "sgd" else 0.0
+    num_classes = len(load_data(settings.data).classes) if with_dataset else None  # memoised: loaded already
+    return ReplyLimits(num_classes=num_classes or None, max_num_examples=settings.max_num_examples,
+                       batch_size=settings.batch_size, momentum=momentum)
 
 
 def server_test_set(settings: RunSettings) -> GraspDataset | None:
@@ -91,7 +107,8 @@ def preflight(settings: RunSettings, grid: MeteredGrid) -> tuple[GraspDataset | 
     node_ids = wait_for_nodes(grid, settings.min_robots, settings.node_timeout)
     settings.check_num_robots(len(node_ids))  # before the robots load their data
     failures: dict[int, str] = {}
-    reports = query_robots(grid, node_ids, settings.node_timeout, failures=failures)
+    reports = query_robots(grid, node_ids, settings.node_timeout, failures=failures,
+                           limits=reply_limits(settings, test_set is not None))
     if len(reports) < settings.min_robots:
         raise NotEnoughUpdates(_query_failure(len(reports), node_ids, failures, settings.min_robots))
     settings.check_num_robots(len(reports))
@@ -206,18 +223,24 @@ def run_mtf(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport], fir
         min_updates=settings.min_updates,
         phase_timeout=settings.phase_timeout,
         ranking=restored,
+        limits=reply_limits(settings, run.test_set is not None),
+        robust=settings.robust,
+        clip_norm=settings.clip_norm or None,
     )
 
     def on_round_end(server_round: int, new_arrays: ArrayRecord, outcome, evaluation) -> None:
         data = outcome.to_dict()
+        refused = {"model-refused": data["model-refused"]} if "model-refused" in data else {}
         run.record_round(server_round, new_arrays, evaluation, outcome.seconds, outcome.logical_bytes,
                          outcome.physical_bytes, {"updates": outcome.num_updates, "failures": data["failures"],
                                                   "attempts": data["attempts"],
                                                   "failed-attempts": data["failed-attempts"],
-                                                  "groups": data["groups"]})
+                                                  "groups": data["groups"], **refused})
 
     strategy.rank_reports(reports)
     assert strategy.ranking is not None
+    if strategy.excluded:  # robots whose reports were implausible (only then: honest results keep their keys)
+        run.recorder.data["excluded-robots"] = strategy.excluded
     run.keys = {r.node_id: r.key for r in strategy.ranking.robots}
     run.recorder.data["strategy-ranking"] = strategy.ranking.to_rows()
     run.recorder.set_ranking(_ranking_rows(strategy.ranking, tiers=True))
@@ -235,6 +258,11 @@ def run_vanilla(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport],
     The robots are ranked too (one tier), only to record their scores beside MTF-Grasp's.
     """
     settings, grid = run.settings, run.grid
+    limits = reply_limits(settings, run.test_set is not None)
+    reports, refused = screen_reports(reports, limits)
+    excluded = {**reports.left_out, **refused}
+    if excluded:  # robots whose reports were implausible take no part
+        run.recorder.data["excluded-robots"] = excluded
     ranking = rank_robots(reports, num_top=1, lambda_dds=settings.lambda_dds, lambda_dqs=settings.lambda_dqs)
     run.keys = {r.node_id: r.key for r in reports}
     run.recorder.set_ranking(_ranking_rows(ranking, tiers=False))
@@ -243,6 +271,7 @@ def run_vanilla(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport],
     offset = first_round - 1  # Flower's strategies count rounds from 1
     strategy_class = ScreenedFedNova if settings.strategy == "fednova" else ScreenedFedAvg
     strategy = strategy_class(robot_keys=run.keys, min_updates=settings.min_updates, round_offset=offset,
+                              reported={r.node_id: r.num_examples for r in reports}, limits=limits,
                               fraction_evaluate=0.0, min_available_nodes=1, min_train_nodes=1)
 
     def evaluate_fn(server_round: int, new_arrays: ArrayRecord) -> MetricRecord | None:
@@ -253,7 +282,8 @@ def run_vanilla(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport],
         moved = grid.total_bytes - run.bytes_at_round_start
         run.record_round(server_round + offset, new_arrays, evaluation, time.monotonic() - run.round_started,
                          moved, moved, {"updates": strategy.last_updates, "failures": strategy.last_failures,
-                                        "attempts": 1})
+                                        "attempts": 1, **({"model-refused": strategy.last_model_refused}
+                                                          if strategy.last_model_refused else {})})
         run.round_started, run.bytes_at_round_start = time.monotonic(), grid.total_bytes
         return evaluation
 
