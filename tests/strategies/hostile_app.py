@@ -101,7 +101,7 @@ def _scaled(array: Array, values: Callable[[np.ndarray], np.ndarray]) -> Array:
     return Array(np.ascontiguousarray(values(original).astype(original.dtype)))
 
 
-# Lies about the model: one entry ("w") of the reply's ArrayRecord is replaced.
+# Lies about the model: the first entry of the reply's ArrayRecord ("w" in the toy app) is replaced.
 ARRAY_LIES: dict[str, ArrayLie] = {
     "weights-nan": lambda a: _scaled(a, lambda v: np.full_like(v, np.nan)),
     "weights-inf": lambda a: _scaled(a, lambda v: np.full_like(v, np.inf)),
@@ -133,7 +133,8 @@ def lie_kinds(message_type: str) -> list[str]:
     return kinds
 
 
-def _lie(reply: Message, message: Message, kind: str) -> Message:
+def lied_reply(reply: Message, message: Message, kind: str) -> Message:
+    """``reply`` (an honest reply to ``message``) rewritten by the lie ``kind``."""
     content = reply.content
     metrics = content[METRICS_KEY]
     records: dict[str, object] = {}
@@ -146,7 +147,8 @@ def _lie(reply: Message, message: Message, kind: str) -> Message:
     if ARRAYS_KEY in content:
         arrays = content[ARRAYS_KEY]
         if kind in ARRAY_LIES:
-            arrays = ArrayRecord({k: (ARRAY_LIES[kind](v) if k == "w" else v) for k, v in arrays.items()})
+            first = next(iter(arrays))
+            arrays = ArrayRecord({k: (ARRAY_LIES[kind](v) if k == first else v) for k, v in arrays.items()})
         records[ARRAYS_KEY] = arrays
     return Message(RecordDict(records), reply_to=message)
 
@@ -170,7 +172,7 @@ def make_app(relay: bool) -> Callable[[Message, Context], Message]:
             raise RuntimeError(f"robot {config['partition-id']} fails {message_type}")
         reply = inner(message, context)
         if config.get("lie") is not None and config.get("lie-on") == message_type:
-            return _lie(reply, message, str(config["lie"]))
+            return lied_reply(reply, message, str(config["lie"]))
         scale = config.get("poison-scale")
         if scale is not None and message_type == "train" and ARRAYS_KEY in message.content:
             return _poisoned(reply, message, float(scale))
@@ -179,4 +181,4 @@ def make_app(relay: bool) -> Callable[[Message, Context], Message]:
     return app
 
 
-__all__ = ["ARRAY_LIES", "METRIC_LIES", "NUM_CLASSES", "QUERY_LIES", "lie_kinds", "make_app"]
+__all__ = ["ARRAY_LIES", "METRIC_LIES", "NUM_CLASSES", "QUERY_LIES", "lie_kinds", "lied_reply", "make_app"]
