@@ -89,7 +89,9 @@ def test_stop_leaves_no_process_of_its_flwr_home(tmp_path):
     stray = subprocess.Popen(["sleep", "300"], env=env, start_new_session=True)
     # one that ignores SIGTERM must still go
     stubborn = subprocess.Popen(["sh", "-c", "trap '' TERM; sleep 300"], env=env, start_new_session=True)
-    time.sleep(0.3)
+    deadline = time.monotonic() + 30  # sh forks its sleep when the (possibly busy) machine gets to it
+    while len(processes_of(home)) < 4 and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert len(processes_of(home)) == 4  # sleep, sleep, and sh with its sleep (which inherits the ignored TERM)
     processes.stop(timeout=2)
     assert processes_of(home) == []
