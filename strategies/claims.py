@@ -7,7 +7,7 @@ robot (``dds``, ``num-examples``), so one robot that lies, or is broken, could o
 whole federation. Each scalar is therefore checked on its own (a finite number, an integer where
 it counts something, within its range) and against what the server already knows:
 
-* ``0 <= num-examples <= max_num_examples``, an integer;
+* ``0 <= num-examples <= max_num_examples``, an integer (ranking, training and evaluation replies);
 * ``dds`` is 0 for a robot without samples and otherwise ``1 <= dds <= min(num_classes,
   num-examples)``: ``sum_c n_c / max_c n_c`` is at least 1, at most the number of classes the
   robot holds, and at most its sample count;
@@ -44,6 +44,7 @@ __all__ = [
     "Implausible",
     "ReplyLimits",
     "TrainClaim",
+    "check_evaluation_metrics",
     "check_report",
     "check_train_metrics",
     "reported_count",
@@ -174,6 +175,26 @@ def check_report(num_examples: object, dds: object, limits: ReplyLimits) -> tupl
         raise Implausible(f"{DDS!r} = {dds!r} is impossible with {count} samples (sum/max of class counts lies "
                           f"between 1 and the sample count)")
     return count, score
+
+
+def check_evaluation_metrics(metrics: Mapping[str, object], limits: ReplyLimits, finite: bool = True) -> int:
+    """An evaluation reply's ``num-examples``, checked, and with ``finite`` every other metric too.
+
+    Evaluation metrics are averaged weighted by ``num-examples``, so one infinite or NaN value (or
+    an unbounded count) would make the federation's figure meaningless: metrics that are to be
+    averaged must be finite. A robot's own figures, reported as they are, may be NaN (a diverged
+    local model): ``finite=False`` checks only the count. Raises :class:`Implausible` naming the
+    metric; a missing ``num-examples`` is a ``ValueError`` too.
+    """
+    if NUM_EXAMPLES not in metrics:
+        raise ValueError(f"metric {NUM_EXAMPLES!r} missing")
+    count = reported_count(NUM_EXAMPLES, metrics[NUM_EXAMPLES], limits.max_num_examples,
+                           "the bound max_num_examples =")
+    if finite:
+        for key, value in metrics.items():
+            for item in value if isinstance(value, list) else [value]:
+                reported_real(key, item, -math.inf, math.inf)
+    return count
 
 
 def _close(a: float, b: float) -> bool:

@@ -65,7 +65,7 @@ from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords, log_
 from ._checks import check_choice, check_integer, check_real
 from ._rounds import RoundRun, train_message
 from .aggregation import AGGREGATIONS, DEFAULT_TRIM_FRACTION, ROBUST_RULES, aggregate_updates, model_problem
-from .claims import ReplyLimits
+from .claims import ReplyLimits, check_evaluation_metrics
 from .errors import NotEnoughUpdates, ProtocolError
 from .nodes import evaluate_robots, query_robots, screen_reports, send_and_receive, wait_for_nodes
 from .outcomes import RoundOutcome
@@ -393,7 +393,8 @@ class MTFGrasp(Strategy):
     def aggregate_evaluate(self, server_round: int, replies: Iterable[Message]) -> MetricRecord | None:
         """The robots' evaluation metrics by ``evaluate_metrics_aggr_fn`` (weighted by ``num-examples``).
 
-        Error replies and replies without a ``num-examples`` metric are logged and left out; a
+        Error replies, replies without a ``num-examples`` metric and replies whose metrics are not
+        finite or whose count is implausible (:mod:`strategies.claims`) are logged and left out; a
         ClientApp without an ``evaluate`` handler stops the run (:class:`~strategies.errors.ProtocolError`).
         """
         usable = []
@@ -413,10 +414,18 @@ class MTFGrasp(Strategy):
                 log(WARNING, "Evaluation reply of node %d has no %r metric", reply.metadata.src_node_id,
                     NUM_EXAMPLES)
                 continue
-            usable.append(reply.content)
-        if sum(float(next(iter(c.metric_records.values()))[NUM_EXAMPLES]) for c in usable) == 0:
+            try:
+                check_evaluation_metrics(metrics, self.limits)
+            except ValueError as err:
+                log(WARNING, "Evaluation reply of node %d refused: %s", reply.metadata.src_node_id, err)
+                continue
+            usable.append((reply.metadata.src_node_id, reply.content))
+        # in robot-key order, not arrival order: the weighted sums are then the same in every run
+        key = {} if self.ranking is None else {r.node_id: r.key for r in self.ranking.robots}
+        contents = [c for _, c in sorted(usable, key=lambda nc: natural_key(key.get(nc[0], str(nc[0]))))]
+        if sum(float(next(iter(c.metric_records.values()))[NUM_EXAMPLES]) for c in contents) == 0:
             return None
-        return self.evaluate_metrics_aggr_fn(usable, NUM_EXAMPLES)
+        return self.evaluate_metrics_aggr_fn(contents, NUM_EXAMPLES)
 
     def evaluate_robots(
         self, grid: Grid, timeout: float, config: ConfigRecord | None = None,

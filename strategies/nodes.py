@@ -15,7 +15,7 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDic
 from flwr.common import log
 from flwr.serverapp import Grid
 
-from .claims import Implausible, ReplyLimits, check_report
+from .claims import Implausible, ReplyLimits, check_evaluation_metrics, check_report
 from .errors import ProtocolError
 from .protocol import ARRAYS_KEY, CONFIG_KEY, DDS, EVALUATE, NUM_EXAMPLES, QUERY, REPLIES, handler_decorator
 from .ranking import RobotReport
@@ -239,10 +239,14 @@ def _query_protocol_error(no_handler: list[int], malformed: dict[int, str]) -> P
 
 
 def evaluate_robots(grid: Grid, keys: Mapping[int, str], timeout: float, config: ConfigRecord | None = None,
-                    arrays: ArrayRecord | None = None, poll_interval: float = 0.2) -> dict[str, MetricRecord | str]:
+                    arrays: ArrayRecord | None = None, poll_interval: float = 0.2,
+                    limits: ReplyLimits | None = None) -> dict[str, MetricRecord | str]:
     """Send ``evaluate`` to the robots in ``keys`` (node id -> key).
 
-    Returns each robot's metrics, or the reason it has none.
+    Returns each robot's metrics, or the reason it has none: an error, silence, or a
+    ``num-examples`` that fails :func:`strategies.claims.check_evaluation_metrics` (``limits``,
+    default ``ReplyLimits()``). Other metrics come as the robot reported them (NaN included):
+    check them with ``check_evaluation_metrics`` before averaging them.
     """
     messages = []
     for node_id in keys:
@@ -252,9 +256,18 @@ def evaluate_robots(grid: Grid, keys: Mapping[int, str], timeout: float, config:
         messages.append(Message(content, dst_node_id=node_id, message_type=EVALUATE))
     results: dict[str, MetricRecord | str] = {key: f"no reply within {timeout:.0f}s" for key in keys.values()}
     for reply in send_and_receive(grid, messages, timeout, poll_interval):
-        key = keys[reply.metadata.src_node_id]
+        key = keys.get(reply.metadata.src_node_id)
+        if key is None:  # a reply from a node that was not asked
+            continue
         if reply.has_error():
             results[key] = error_reason(reply)
-        else:
-            results[key] = next(iter(reply.content.metric_records.values()), MetricRecord())
+            continue
+        metrics = next(iter(reply.content.metric_records.values()), MetricRecord())
+        try:
+            check_evaluation_metrics(metrics, limits or ReplyLimits(), finite=False)
+        except ValueError as err:
+            results[key] = f"evaluation refused: {err}"
+            log(WARNING, "Evaluation of robot %s refused: %s", key, err)
+            continue
+        results[key] = metrics
     return results

@@ -22,7 +22,7 @@ from mtf_grasp_app.federation.faults import parse_faults
 from mtf_grasp_app.federation.results import RunRecorder
 from mtf_grasp_app.federation.robot import evaluate_arrays, select_device
 from mtf_grasp_app.settings import ConfigError, RunSettings
-from strategies.claims import ReplyLimits
+from strategies.claims import ReplyLimits, check_evaluation_metrics
 from strategies.errors import NotEnoughUpdates
 from strategies.metering import MeteredGrid
 from strategies.mtf_grasp import MTFGrasp
@@ -175,9 +175,10 @@ class ServerRun:
 
     def federated_evaluate(self, arrays: ArrayRecord) -> MetricRecord | None:
         """Evaluation on the robots' own test sets, weighted by their sizes."""
-        results = evaluate_robots(self.grid, self.keys, self.settings.phase_timeout, arrays=arrays)
+        limits = reply_limits(self.settings, self.test_set is not None)
+        results = evaluate_robots(self.grid, self.keys, self.settings.phase_timeout, arrays=arrays, limits=limits)
         usable = [RecordDict({"metrics": m}) for m in results.values()
-                  if isinstance(m, MetricRecord) and "accuracy" in m and int(m[NUM_EXAMPLES]) > 0]
+                  if isinstance(m, MetricRecord) and _averageable(m, limits)]
         if not usable:
             return None
         return aggregate_metricrecords(usable, NUM_EXAMPLES)
@@ -196,6 +197,20 @@ class ServerRun:
         log(logging.INFO, "Round %d/%d: accuracy %.4f, loss %.4f, %.1fs, logical %.2f MB, physical %.2f MB",
             server_round, self.settings.num_server_rounds, accuracy, loss, seconds, logical / 2**20,
             physical / 2**20)
+
+
+def _averageable(metrics: MetricRecord, limits: ReplyLimits) -> bool:
+    """Whether a robot's evaluation may enter the federation's weighted mean.
+
+    Some samples, every metric finite, and an accuracy that is a share: one robot's NaN or
+    ``accuracy = 1e9`` would otherwise be the federation's figure.
+    """
+    try:
+        count = check_evaluation_metrics(metrics, limits)
+    except ValueError as err:
+        log(logging.WARNING, "Evaluation left out of the federated mean: %s", err)
+        return False
+    return count > 0 and "accuracy" in metrics and 0.0 <= float(metrics["accuracy"]) <= 1.0
 
 
 def run_mtf(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport], first_round: int,

@@ -86,7 +86,9 @@ def baselines(tiny_synthetic, tmp_path_factory):
             if message_type == "query":  # the federation without the liar
                 made[key] = serve(tiny_synthetic, out, name, client_app, absent=liar, strategy=strategy)
             else:
-                made[key] = serve(tiny_synthetic, out, name, lying_app(liar, message_type, None), strategy=strategy)
+                extra = {"evaluation": "robots"} if message_type == "evaluate" else {}
+                made[key] = serve(tiny_synthetic, out, name, lying_app(liar, message_type, None), strategy=strategy,
+                                  **extra)
         return made[key]
 
     return baseline
@@ -157,3 +159,18 @@ def test_robust_aggregation_is_a_run_config_key(tiny_synthetic, tmp_path):
     # Assert: a different rule, so a different model, from the same honest robots
     assert res["status"] == "completed" and [r["failures"] for r in res["rounds"]] == [{}, {}]
     assert any(not torch.equal(res["model"][k], plain["model"][k]) for k in plain["model"])
+
+
+@pytest.mark.parametrize("lie", ["num-examples-inf", "num-examples-1e12", "accuracy-nan", "accuracy-inf"])
+def test_evaluation_lie_on_the_robots_is_left_out_of_the_recorded_accuracy(tiny_synthetic, tmp_path, baselines, lie):
+    # Prepare: the server holds no test set, the robots evaluate the global model
+    honest = baselines("mtf-avg", LOW_LIAR, "evaluate")
+
+    # Execute
+    res = serve(tiny_synthetic, tmp_path, "lie", lying_app(LOW_LIAR, "evaluate", lie), strategy="mtf-avg",
+                evaluation="robots")
+
+    # Assert: completed, and each round's accuracy and loss are the baseline's
+    assert res["status"] == "completed"
+    assert [(r["accuracy"], r["loss"]) for r in res["rounds"]] == [(r["accuracy"], r["loss"]) for r in honest["rounds"]]
+    assert_same_model(res["model"], honest["model"])

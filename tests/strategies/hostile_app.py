@@ -2,7 +2,8 @@
 
 A robot's node config says how it misbehaves:
 
-* ``lie`` (a key of :data:`QUERY_LIES`, :data:`METRIC_LIES` or :data:`ARRAY_LIES`) with ``lie-on``
+* ``lie`` (a key of :data:`QUERY_LIES`, :data:`METRIC_LIES`, :data:`ARRAY_LIES` or
+  :data:`EVALUATION_LIES`) with ``lie-on``
   (a message type): its reply to that message type is rewritten by the lie;
 * ``fail-on`` (a message type): it raises on that message type instead, an honest failure, the
   baseline a rejected lie must be indistinguishable from;
@@ -74,6 +75,18 @@ METRIC_LIES: dict[str, MetricLie] = {
 }
 
 
+# ---------------------------------------------------------------------------- evaluation lies
+# What a robot may claim about the global model's quality: averaged weighted by num-examples.
+EVALUATION_LIES: dict[str, MetricLie] = {
+    "num-examples-inf": lambda m: _with(m, num_examples=math.inf),
+    "num-examples-1e12": lambda m: _with(m, num_examples=10**12),
+    "num-examples-negative": lambda m: _with(m, num_examples=-5),
+    "accuracy-nan": lambda m: _with(m, accuracy=math.nan),
+    "accuracy-inf": lambda m: _with(m, accuracy=math.inf),
+    "loss-list-with-inf": lambda m: _with(m, loss=[1.0, math.inf]),
+}
+
+
 def _npy_header(shape: tuple[int, ...], descr: str) -> bytes:
     """A valid ``.npy`` version 1.0 header declaring ``shape`` and ``descr`` (no data)."""
     stream = io.BytesIO()
@@ -140,6 +153,8 @@ def lied_reply(reply: Message, message: Message, kind: str) -> Message:
     records: dict[str, object] = {}
     if message.metadata.message_type == "query":
         records[METRICS_KEY] = QUERY_LIES[kind](metrics)
+    elif message.metadata.message_type == "evaluate":
+        records[METRICS_KEY] = EVALUATION_LIES[kind](metrics)
     elif kind in METRIC_LIES:
         records[METRICS_KEY] = METRIC_LIES[kind](metrics)
     else:
@@ -181,4 +196,5 @@ def make_app(relay: bool) -> Callable[[Message, Context], Message]:
     return app
 
 
-__all__ = ["ARRAY_LIES", "METRIC_LIES", "NUM_CLASSES", "QUERY_LIES", "lie_kinds", "lied_reply", "make_app"]
+__all__ = ["ARRAY_LIES", "EVALUATION_LIES", "METRIC_LIES", "NUM_CLASSES", "QUERY_LIES", "lie_kinds", "lied_reply",
+           "make_app"]

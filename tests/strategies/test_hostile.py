@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from flwr.app import Array, ArrayRecord, ConfigRecord
+from flwr.app import Array, ArrayRecord, ConfigRecord, MetricRecord
 from flwr.serverapp.strategy import FedAvg
 
 from strategies.claims import ReplyLimits
 from strategies.local_grid import LocalGrid
 from strategies.mtf_grasp import MTFGrasp
+from strategies.nodes import evaluate_robots
 from strategies.protocol import EPOCHS
 from strategies.screened import ScreenedFedAvg, ScreenedFedNova, ScreenedRounds
 from tests.strategies import hostile_app, toy_app
@@ -43,6 +44,7 @@ def run(configs: dict[int, dict[str, object]], relay: str = "client", aggregatio
     grid = LocalGrid(hostile_app.make_app(relay == "client"), configs)
     result = strategy.start(grid, toy_app.initial_arrays(), num_rounds=ROUNDS, timeout=30)
     assert len(strategy.history) == ROUNDS  # the run finished
+    strategy.last_result = result
     return strategy, result.arrays
 
 
@@ -144,6 +146,44 @@ def test_rejections_say_what_is_wrong(kind, expected):
 
     # Assert
     assert strategy.history[0].failures[str(LOW_LIAR)].startswith(expected)
+
+
+# ---------------------------------------------------------------------------- evaluation lies
+@pytest.mark.parametrize("kind", list(hostile_app.EVALUATION_LIES))
+def test_evaluation_lie_is_left_out_of_the_federated_mean(kind):
+    # Prepare: every robot evaluates; the baseline's liar fails its evaluation honestly
+    honest, _ = run(nodes(LOW_LIAR, **{"fail-on": "evaluate"}), fraction_evaluate=1.0)
+
+    # Execute
+    strategy, _ = run(nodes(LOW_LIAR, lie=kind, **{"lie-on": "evaluate"}), fraction_evaluate=1.0)
+
+    # Assert: the same federated figures as without the liar's evaluation, all finite
+    for server_round in range(1, ROUNDS + 1):
+        metrics = strategy_metrics(strategy, server_round)
+        assert metrics == strategy_metrics(honest, server_round)
+        assert all(np.isfinite(v) for v in metrics.values())
+
+
+def strategy_metrics(strategy: MTFGrasp, server_round: int) -> dict[str, float]:
+    return dict(strategy.last_result.evaluate_metrics_clientapp[server_round])
+
+
+@pytest.mark.parametrize("kind, reason", [
+    ("num-examples-inf", "evaluation refused: 'num-examples' must be a finite number, got inf"),
+    ("num-examples-1e12", "evaluation refused: 'num-examples' = 1000000000000 is above the bound"),
+])
+def test_evaluate_robots_names_an_implausible_count(kind, reason):
+    # Prepare
+    configs = nodes(LOW_LIAR, lie=kind, **{"lie-on": "evaluate"})
+    keys = {node: str(config["partition-id"]) for node, config in configs.items()}
+
+    # Execute
+    results = evaluate_robots(LocalGrid(hostile_app.make_app(False), configs), keys, timeout=5,
+                              arrays=toy_app.initial_arrays())
+
+    # Assert: the liar's count is refused, a robot's own NaN figures would pass as reported
+    assert str(results[str(LOW_LIAR)]).startswith(reason)
+    assert all(isinstance(results[k], MetricRecord) for k in keys.values() if k != str(LOW_LIAR))
 
 
 # ---------------------------------------------------------------------------- vanilla strategies
@@ -250,5 +290,6 @@ def test_hostile_case_count():
     # the figures docs/strategies.md and README's reliability table quote
     query_cases = len(hostile_app.QUERY_LIES)
     train_cases = 2 * len(TRAIN_CASES)  # FedAvg and FedNova at both tiers
+    evaluation_cases = len(hostile_app.EVALUATION_LIES)
     vanilla_cases = 2 * len(VANILLA_KINDS)
-    assert (query_cases, train_cases, vanilla_cases) == (15, 260, 16)
+    assert (query_cases, train_cases, evaluation_cases, vanilla_cases) == (15, 260, 6, 16)
