@@ -18,9 +18,10 @@
 #   KEY_ALG        ec (default: ECDSA P-384 keys, made in milliseconds) or rsa
 #   KEY_BITS       RSA key size with KEY_ALG=rsa (default 4096)
 #   FORCE=1        overwrite existing files (otherwise the script refuses)
+#   KEY_OWNER      user[:group] to hand server.key to (chown, so as root), e.g. 49999:49999, the
+#                  unprivileged user of the SuperLink image, which reads the bind-mounted key
 #
-# server.key is left readable (0644) inside a 0700 folder so that the SuperLink container's
-# unprivileged user can read the bind-mounted file; ca.key stays 0600.
+# Both private keys are 0600 (owner only) in a 0700 folder; ca.key is never mounted anywhere.
 set -euo pipefail
 
 out="${1:-$(cd "$(dirname "$0")" && pwd)/certs}"
@@ -62,6 +63,9 @@ openssl x509 -req -sha384 -days "$days" -in "$work/server.csr" \
     -extfile "$work/server.ext" -out "$out/server.pem" 2>/dev/null
 
 openssl verify -CAfile "$out/ca.crt" "$out/server.pem" >/dev/null
-chmod 600 "$out/ca.key"
-chmod 644 "$out/ca.crt" "$out/server.pem" "$out/server.key"
+chmod 600 "$out/ca.key" "$out/server.key"
+chmod 644 "$out/ca.crt" "$out/server.pem"
+if [ -n "${KEY_OWNER:-}" ]; then
+    chown "$KEY_OWNER" "$out/server.key"
+fi
 echo "certs.sh: wrote $out/{ca.crt,ca.key,server.pem,server.key} (SAN $san)"

@@ -8,9 +8,10 @@
 #        OUT_DIR/supernode-<i>.pub  public key: registered on the SuperLink by the operator
 #                                   (flwr supernode register OUT_DIR/supernode-<i>.pub <connection>)
 #
-# FORCE=1 overwrites existing keys. Private keys are left readable (0644) inside a 0700 folder so
-# that the SuperNode container's unprivileged user (uid 49999) can read the bind-mounted file; on
-# a real robot keep each key 0600, owned by the user that runs flower-supernode.
+# FORCE=1 overwrites existing keys. Private keys are 0600 (owner only) in a 0700 folder;
+# KEY_OWNER=user[:group] (chown, so as root) hands them to the user that runs flower-supernode,
+# e.g. KEY_OWNER=49999:49999 for the SuperNode container's unprivileged user, which reads the
+# bind-mounted key.
 set -euo pipefail
 
 out="${1:-$(cd "$(dirname "$0")" && pwd)/keys}"
@@ -26,6 +27,10 @@ for ((i = 0; i < count; i++)); do
     fi
     rm -f "$key" "$key.pub"
     ssh-keygen -q -t ecdsa -b 384 -N "" -C "supernode-$i" -f "$key"
-    chmod 644 "$key" "$key.pub"
+    chmod 600 "$key"
+    chmod 644 "$key.pub"
+    if [ -n "${KEY_OWNER:-}" ]; then
+        chown "$KEY_OWNER" "$key"
+    fi
 done
 echo "node-keys.sh: wrote $count key pairs to $out"
