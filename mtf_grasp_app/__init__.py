@@ -1,0 +1,1 @@
+"""MTF-Grasp: the Flower app (ServerApp, ClientApp, settings) and its layers (see README "Layout")."""

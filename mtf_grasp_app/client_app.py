@@ -30,7 +30,6 @@ from flwr.app import Array, ArrayRecord, ConfigRecord, Context, Message, MetricR
 from flwr.clientapp import ClientApp
 from flwr.common import log
 
-from mtf_grasp_app.settings import RunSettings, load_settings
 from mtf_grasp_app.federation.delivery import FINAL_MODEL, receive_final_model
 from mtf_grasp_app.federation.faults import fault_for
 from mtf_grasp_app.federation.logs import use_flower_console
@@ -44,6 +43,7 @@ from mtf_grasp_app.federation.robot import (
     train_robot,
 )
 from mtf_grasp_app.grasp.threads import configure_threads
+from mtf_grasp_app.settings import RunSettings, load_settings
 from strategies.protocol import (
     AGGREGATION,
     ARRAYS_KEY,
@@ -138,7 +138,6 @@ def query(message: Message, context: Context) -> Message:
     settings, robot = _robot(context)
     _inject(settings, robot, message, "query")
     select_device(settings, context.node_config)  # a device this robot lacks fails the ranking, before training
-    select_device(settings, context.node_config)  # a device this robot lacks fails the ranking, before training
     metrics = MetricRecord({NUM_EXAMPLES: robot.num_examples, DDS: robot.dds})
     if robot.partition_id >= 0:
         metrics["partition-id"] = robot.partition_id
@@ -203,8 +202,10 @@ def train_aggregate(message: Message, context: Context) -> Message:
 
 @app.evaluate()
 def evaluate(message: Message, context: Context) -> Message:
-    """Rectangle-metric accuracy of the sent model, or (config ``model = "local"``) of this
-    robot's last local model, on the robot's test set."""
+    """Rectangle-metric accuracy on the robot's test set.
+
+    Of the sent model, or (config ``model = "local"``) of this robot's last local model.
+    """
     settings, robot = _robot(context)
     _inject(settings, robot, message, "evaluate")
     if str(_config(message).get("model", "")) == "local":

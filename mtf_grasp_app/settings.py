@@ -123,7 +123,7 @@ class RunSettings:
 
     @property
     def data(self) -> DataSpec:
-        """The dataset, its preprocessing and its held-out split, as :func:`~mtf_grasp_app.data.loading.load_data` takes them."""
+        """The dataset, its preprocessing and its held-out split (what ``load_data`` takes)."""
         return DataSpec(self.dataset, self.data_dir, self.categories, self.image_size, self.crop_size, self.split,
                         self.test_fraction, self.seed, self.synthetic_images)
 
@@ -135,7 +135,8 @@ class RunSettings:
     def check_num_robots(self, num_robots: int) -> None:
         """Stop with a ConfigError when ``num-top`` does not fit ``num_robots`` robots."""
         if self.is_mtf and not 1 <= self.num_top < num_robots:
-            raise ConfigError("num-top", f"must be in [1, {num_robots - 1}] with {num_robots} robots, got {self.num_top}")
+            raise ConfigError("num-top",
+                              f"must be in [1, {num_robots - 1}] with {num_robots} robots, got {self.num_top}")
         if self.partitioning == "quantity" and not 1 <= self.num_top < num_robots:
             raise ConfigError("num-top", f"quantity skew needs 1 <= num-top < {num_robots}, got {self.num_top}")
 
@@ -255,6 +256,9 @@ def _check(s: RunSettings) -> None:
         raise ConfigError("device", str(err)) from None
     if s.grouping == "attribute" and not s.group_attribute:
         raise ConfigError("group-attribute", "grouping 'attribute' needs a node attribute name")
+    if s.is_mtf and s.num_top > s.min_robots:
+        # MTFGrasp would refuse it too, but only after the robots connected
+        raise ConfigError("num-top", f"must be <= min-robots ({s.min_robots}), got {s.num_top}")
     if s.max_num_examples < 1:
         raise ConfigError("max-num-examples", f"must be >= 1, got {s.max_num_examples}")
     if s.clip_norm < 0:

@@ -9,8 +9,8 @@ from flwr.app import ArrayRecord, ConfigRecord, Message, RecordDict
 from flwr.serverapp.strategy import FedAvg
 
 from mtf_grasp_app.client_app import app as client_app
-from mtf_grasp_app.settings import load_settings
 from mtf_grasp_app.federation.robot import new_model
+from mtf_grasp_app.settings import load_settings
 from strategies import FedNova, LocalGrid, MTFGrasp
 
 N = 4

@@ -19,8 +19,8 @@ from mtf_grasp_app.client_app import app as client_app
 from mtf_grasp_app.settings import ConfigError, load_settings
 from strategies import LocalGrid
 from strategies.mtf_grasp import NotEnoughUpdates
-from strategies.ranking import rank_robots
 from strategies.nodes import query_robots
+from strategies.ranking import rank_robots
 from tests.federation.test_reliability import N, node_configs, results, run_config, serve
 
 
@@ -50,6 +50,7 @@ def message_types(grid: LocalGrid) -> set[str]:
         ({"strategy": "fedprox"}, "strategy", "'fedprox' is not one of mtf-avg, mtf-nova, fedavg, fednova"),
         ({"min-updates": 0}, "min-updates", "must be >= 1, got 0"),
         ({"phase-timeout": 0.0}, "phase-timeout", "must be > 0, got 0.0"),
+        ({"num-top": 8}, "num-top", "must be <= min-robots (7), got 8"),
         ({"lr": float("nan")}, "lr", "expected a finite number, got nan"),
         ({"lambda-dds": float("inf")}, "lambda-dds", "expected a finite number, got inf"),
         ({"node-timeout": float("nan")}, "node-timeout", "expected a finite number, got nan"),

@@ -1,0 +1,1 @@
+"""Files -> samples -> arrays -> train/test splits -> robot shares (no Flower import)."""

@@ -1,0 +1,1 @@
+"""What a run needs beside Flower's loop: robots, runners, results, faults, delivery, logs."""

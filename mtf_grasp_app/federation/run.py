@@ -312,7 +312,9 @@ def run_vanilla(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport],
 def initial_evaluation(run: ServerRun, arrays: ArrayRecord) -> dict[str, float] | None:
     """The initial model's accuracy and loss on the server's test set (None without one)."""
     evaluation = run.evaluate(0, arrays)
-    return None if evaluation is None else {"accuracy": float(evaluation["accuracy"]), "loss": float(evaluation["loss"])}
+    if evaluation is None:
+        return None
+    return {"accuracy": float(evaluation["accuracy"]), "loss": float(evaluation["loss"])}
 
 
 def final_evaluation(run: ServerRun, arrays: ArrayRecord) -> dict[str, Any]:

@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 
 from mtf_grasp_app.commands import experiments
-from mtf_grasp_app.settings import load_settings
 from mtf_grasp_app.commands.experiments import (
     PAPER_LAMBDAS,
     PAPER_NUM_TOP,
@@ -19,6 +18,7 @@ from mtf_grasp_app.commands.experiments import (
     run_grid,
     select_cells,
 )
+from mtf_grasp_app.settings import load_settings
 
 
 def test_quantity_grid_is_table_ii():

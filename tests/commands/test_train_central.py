@@ -48,7 +48,8 @@ def small_synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Eight images of the built-in synthetic generator (one or two per class)."""
     from mtf_grasp_app.data.synthetic import generate_synthetic
 
-    return generate_synthetic(tmp_path_factory.mktemp("synthetic") / "small", class_counts=[2, 1, 1, 1, 1, 1, 1], progress=False)
+    out = tmp_path_factory.mktemp("synthetic") / "small"
+    return generate_synthetic(out, class_counts=[2, 1, 1, 1, 1, 1, 1], progress=False)
 
 
 def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny_dataset: Path, tmp_path: Path):
@@ -70,7 +71,8 @@ def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny
     assert json.loads((out / "history.json").read_text()) == json.loads(json.dumps(summary))
 
     model, meta = load_model(out / "model.pt")
-    assert (meta["model"], meta["image_size"], meta["crop_size"], meta["dataset"]) == ("ggcnn-lite", 32, 64, "synthetic")
+    described = (meta["model"], meta["image_size"], meta["crop_size"], meta["dataset"])
+    assert described == ("ggcnn-lite", 32, 64, "synthetic")
     data = loading.load_data(settings.data)
     reloaded = evaluate(model, GraspDataset(data.test), batch_size=32)
     assert reloaded.accuracy == summary["final_accuracy"]
@@ -95,7 +97,8 @@ def _data_with_test_grasps(test_grasps: list[np.ndarray], train_openings: list[f
         return PreparedArrays(np.zeros((n, 4, size, size), np.float32), grasps, [f"s{i}" for i in range(n)],
                                [f"o{i}" for i in range(n)], ["tools"] * n, size, 64, np.zeros((n, 3)))
     train = [Grasp(10.0, 10.0, 0.7, w, 4.0).corners()[None].astype(np.float32) for w in train_openings]
-    return DataSplits(prepared(train), prepared(test_grasps), ("tools",), ["tools"] * len(train), "synthetic", Path("."))
+    return DataSplits(prepared(train), prepared(test_grasps), ("tools",), ["tools"] * len(train), "synthetic",
+                      Path("."))
 
 
 def test_fixed_grasp_baseline_is_centred_horizontal_with_the_median_opening():

@@ -33,7 +33,8 @@ def _marked_prepared() -> PreparedArrays:
     """Two samples whose depth channel marks each rectangle's (integer) centre with a 1."""
     grasps = [
         np.stack([Grasp(9.0, 12.0, 0.4, 10.0, 4.0).corners()]).astype(np.float32),
-        np.stack([Grasp(20.0, 7.0, -1.1, 8.0, 3.0).corners(), Grasp(14.0, 22.0, 1.3, 9.0, 3.0).corners()]).astype(np.float32),
+        np.stack([Grasp(20.0, 7.0, -1.1, 8.0, 3.0).corners(),
+                  Grasp(14.0, 22.0, 1.3, 9.0, 3.0).corners()]).astype(np.float32),
     ]
     inputs = np.zeros((2, 4, S, S), np.float32)
     inputs[:, 1:] = np.random.default_rng(0).normal(size=(2, 3, S, S))
@@ -175,12 +176,14 @@ def test_load_synthetic_layout_splits_and_categorises(tmp_path: Path):
     assert data.source == root and data.dataset == "synthetic"
     # memoised in-process
     assert load_data(data_spec("synthetic", data_dir=str(root), image_size=16, crop_size=32, test_fraction=0.2)) is data
-    assert load_data(data_spec("synthetic", data_dir=root, image_size=16, crop_size=32, test_fraction=0.2, seed=1)) is not data
+    other_seed = data_spec("synthetic", data_dir=root, image_size=16, crop_size=32, test_fraction=0.2, seed=1)
+    assert load_data(other_seed) is not data
 
 
 def test_load_cornell_categories_by_file_name(tmp_path: Path):
     root = _write_cornell(tmp_path / "cornell", with_csv=False)
-    from_z = load_data(data_spec("cornell", data_dir=root, categories=root / "objects_z.txt", image_size=16, crop_size=32))
+    from_z = load_data(data_spec("cornell", data_dir=root, categories=root / "objects_z.txt", image_size=16,
+                                 crop_size=32))
     assert set(from_z.classes) == {"tools", "eatery", "wearables"}
     from_ids = load_data(data_spec("cornell", data_dir=root, image_size=16, crop_size=32, split="object-wise"))
     # no categories file: the object id (here each image is its own object) is the category

@@ -31,7 +31,7 @@ def test_quantity_beta_08_top_share():
     assert top == 40 + 24 + 16
     assert covers_once(parts, 100)
     # each class's 1 - beta is spread over the 5 low-level robots
-    assert [sum(c) for c in zip(*counts(parts[2:], labels, ["c0", "c1", "c2"]))] == [10, 6, 4]
+    assert [sum(c) for c in zip(*counts(parts[2:], labels, ["c0", "c1", "c2"]), strict=False)] == [10, 6, 4]
 
 
 def test_docstring_example_class():
