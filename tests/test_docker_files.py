@@ -519,6 +519,17 @@ def test_e2e_script_is_valid_bash_and_matches_compose(base):
     assert "0.0.0.0" not in text
 
 
+def test_ci_wrapper_installs_starts_and_stops_only_its_own_dockerd():
+    script = DOCKER / "e2e-ci.sh"
+    text = script.read_text()
+    assert subprocess.run(["bash", "-n", str(script)], check=False, timeout=30).returncode == 0
+    assert 'bash "$here/e2e.sh"' in text
+    assert "--bridge=none" in text and "--iptables=false" in text  # host networking only
+    assert 'kill "$dockerd_pid"' in text and "pkill" not in text and "killall" not in text
+    for package in ("docker.io", "docker-compose", "mmdebstrap"):
+        assert package in text
+
+
 def test_compose_and_docs_agree_on_commands():
     """The guide quotes the compose invocation and the scripts that exist."""
     guide = (REPO / "docs" / "deployment.md").read_text()
