@@ -72,8 +72,7 @@ cleanup() {
     fi
     [ -n "$wheel_server" ] && kill "$wheel_server" 2>/dev/null
     if [ "${KEEP_IMAGES:-}" != "1" ] && [ ${#created_images[@]} -gt 0 ]; then
-        docker rmi "${created_images[@]}" >/dev/null 2>&1
-        docker image prune -f >/dev/null 2>&1   # the dangling layers of those builds
+        docker rmi "${created_images[@]}" >/dev/null 2>&1   # with their untagged build layers
     fi
     left="$(docker ps -a --filter "label=com.docker.compose.project=$project" -q)"
     [ -z "$left" ] || say "WARNING: containers left: $left"
