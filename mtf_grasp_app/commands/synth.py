@@ -23,13 +23,14 @@ __all__ = ["configure_parser", "run"]
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Options of ``mtf-grasp synth``."""
     parser.add_argument("--out", type=Path, default=None,
-                        help="dataset folder to create (default: the cache folder that runs with "
-                             "dataset = \"synthetic\" and this --num-images and --seed read; kept if already there)")
+                        help="dataset folder to create (default: the cache folder of this size and seed, kept "
+                             "if already there; runs read seed 0's, the built-in set)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     size = parser.add_mutually_exclusive_group()
     size.add_argument("--num-images", type=int, default=None,
                       help=f"images in all, in the paper's class proportions (default {DEFAULT_IMAGES}; "
-                           f"at most {MAX_IMAGES}); run config 'synthetic-images' reads the same set")
+                           f"at most {MAX_IMAGES}); with seed 0 it is the set a run with run config "
+                           "'synthetic-images' of the same size reads")
     size.add_argument("--scale", type=float, default=None,
                       help="multiply every class count instead (at least 2 per class; needs --out)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
