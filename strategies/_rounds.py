@@ -8,18 +8,18 @@ replies, and moves each group through its states (see :class:`GroupState`) one r
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from logging import WARNING
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.common import log
 from flwr.serverapp import Grid
 
 from .aggregation import aggregate_updates, effective_steps
-from .claims import TrainClaim
+from .claims import ReplyLimits, TrainClaim
 from .errors import ProtocolError
 from .metering import array_bytes
 from .outcomes import AggregatedBy, GroupOutcome, RoundOutcome
@@ -42,13 +42,34 @@ from .protocol import (
     handler_decorator,
     member_key,
 )
-from .ranking import natural_key
+from .ranking import Ranking, natural_key
 from .replies import Update, error_reason, metrics_from_reply, missing_handler, update_from_reply
 
-if TYPE_CHECKING:  # the strategy imports this module; the engine only reads its settings
-    from .mtf_grasp import MTFGrasp
 
-__all__ = ["GroupState", "ReplyKind", "RoundRun", "Sent", "train_message"]
+class RoundHost(Protocol):
+    """What the engine reads of its strategy (``MTFGrasp`` is one): settings and the first wave.
+
+    A protocol rather than an import of :mod:`strategies.mtf_grasp`, which imports this module.
+    """
+
+    ranking: Ranking | None
+    relay: str
+    aggregation: str
+    robust: str | None
+    trim_fraction: float
+    clip_norm: float | None
+    limits: ReplyLimits
+    top_epochs: int
+    low_epochs: int
+    num_inner_rounds: int
+    poll_interval: float
+
+    def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
+                        grid: Grid) -> Iterable[Message]:
+        """The first wave of a round: the global model to every top-level robot."""
+        ...
+
+__all__ = ["GroupState", "ReplyKind", "RoundHost", "RoundRun", "Sent", "train_message"]
 
 
 class ReplyKind(StrEnum):
@@ -135,7 +156,7 @@ class RoundRun:
     Every sent message has a deadline; a reply past it counts as a failure and is ignored.
     """
 
-    def __init__(self, strategy: MTFGrasp, grid: Grid, server_round: int, arrays: ArrayRecord,
+    def __init__(self, strategy: RoundHost, grid: Grid, server_round: int, arrays: ArrayRecord,
                  config: ConfigRecord, phase_timeout: float) -> None:
         assert strategy.ranking is not None
         self.strategy, self.grid, self.server_round = strategy, grid, server_round

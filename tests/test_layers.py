@@ -140,3 +140,34 @@ def test_settings_and_the_command_table_import_without_torch(module: str):
     code = f"import sys, {module}; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "False"
+
+
+def import_cycles(sources: list[tuple[str, str, bool]]) -> list[list[str]]:
+    """Cycles in the module graph of ``sources`` (TYPE_CHECKING and function-level imports included)."""
+    modules = {source for source, _, _ in sources}
+    graph = {source: sorted({t for _, t in imported_modules(source, text, is_package) if t in modules and t != source})
+             for source, text, is_package in sources}
+    cycles, state = [], {}
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = "open"
+        for target in graph[module]:
+            if state.get(target) == "open":
+                cycles.append([*path[path.index(target):], target])
+            elif target not in state:
+                visit(target, [*path, target])
+        state[module] = "done"
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [module])
+    return cycles
+
+
+def test_no_module_imports_itself_back():
+    assert import_cycles(project_sources()) == []
+
+
+def test_the_cycle_check_sees_a_cycle():
+    sources = [("strategies.a", "from .b import x", False), ("strategies.b", "if 0:\n    from .a import y", False)]
+    assert import_cycles(sources) == [["strategies.a", "strategies.b", "strategies.a"]]
