@@ -38,7 +38,6 @@ import logging
 import os
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
@@ -51,19 +50,17 @@ from mtf_grasp_app.commands.flower_processes import (
     APP_DIR,
     CONNECTION,
     FlowerProcesses,
-    FlowerRunError,
-    Interrupted,
     fix_run_folder,
     flower_env,
     flwr_run,
     free_port,
     processes_of,
     recording_the_end,
+    run_and_report,
     stop_on_signals,
     write_connection,
 )
 from mtf_grasp_app.commands.options import add_run_config_option, read_run_config_args
-from mtf_grasp_app.settings import ConfigError
 
 __all__ = ["CERTS_SCRIPT", "ISOLATIONS", "TlsFiles", "NodeKey", "make_certificates", "make_node_keys",
            "robot_node_configs", "LocalDeployment", "processes_of", "deploy_local", "configure_parser", "run",
@@ -384,21 +381,12 @@ def run(args: argparse.Namespace) -> int:
     """Deploy, run, stop; exit status 1 unless the run finished completed."""
     num_robots = len(args.robot_data_dir) if args.robot_data_dir else args.num_robots
     configs = robot_node_configs(num_robots, args.robot_data_dir)
-    try:
+
+    def start() -> tuple[str, Path]:
         values = read_run_config_args(args.run_config)
         values.setdefault("min-robots", num_robots)
-        status, work_dir = deploy_local(values, configs, args.work_dir, tls=args.tls or args.node_auth,
-                                        node_auth=args.node_auth, isolation=args.isolation,
-                                        superexec_poll_interval=args.superexec_poll_interval,
-                                        database=args.superlink_database)
-    except Interrupted as interrupted:
-        print(f"run {interrupted}: every process it started is stopped")
-        return 128 + interrupted.signum
-    except FlowerRunError as error:
-        print(f"run failed: {error}")
-        return 1
-    except ConfigError as error:  # refused before Flower started
-        print(f"mtf-grasp deploy-local: {error}", file=sys.stderr)
-        return 2
-    print(f"run status: {status} (Flower logs: {work_dir})")
-    return 0 if status == "finished:completed" else 1
+        return deploy_local(values, configs, args.work_dir, tls=args.tls or args.node_auth, node_auth=args.node_auth,
+                            isolation=args.isolation, superexec_poll_interval=args.superexec_poll_interval,
+                            database=args.superlink_database)
+
+    return run_and_report("deploy-local", start)

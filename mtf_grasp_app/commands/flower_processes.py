@@ -40,11 +40,13 @@ from pathlib import Path
 
 from flwr.common import log
 
+from mtf_grasp_app.federation.processes import pid_alive
 from mtf_grasp_app.federation.results import mark_unfinished, run_directory
-from mtf_grasp_app.settings import load_settings
+from mtf_grasp_app.settings import ConfigError, load_settings
 
 __all__ = ["APP_DIR", "FlowerProcesses", "FlowerRunError", "Interrupted", "flower_env", "flwr_run", "free_port",
-           "fix_run_folder", "processes_of", "run_status", "simulate", "stop_on_signals", "write_connection"]
+           "fix_run_folder", "processes_of", "run_and_report", "run_status", "simulate", "stop_on_signals",
+           "write_connection"]
 
 #: Signals that stop a command and everything it started.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -214,7 +216,7 @@ class FlowerProcesses:
                 for child in _children_by_parent_flag(process.pid):
                     self._essential_children.setdefault(child, f"{_command_name(child)} started by {name}")
         for pid, what in self._essential_children.items():
-            if not _alive(pid):
+            if not pid_alive(pid):
                 return f"{what} (pid {pid}) exited"
         return None
 
@@ -268,11 +270,11 @@ class FlowerProcesses:
                 for pid in pids:
                     _signal_group(pid, signal.SIGTERM)
                 deadline = time.monotonic() + timeout
-                while time.monotonic() < deadline and any(_alive(p) for p in pids):
+                while time.monotonic() < deadline and any(pid_alive(p) for p in pids):
                     process.poll()
                     time.sleep(0.2)
                 for pid in pids:
-                    if _alive(pid):
+                    if pid_alive(pid):
                         _signal_group(pid, signal.SIGKILL)
                 try:
                     process.wait(timeout=5)
@@ -338,19 +340,6 @@ def _command_name(pid: int) -> str:
         return "process"
     names = [Path(a.decode(errors="replace")).name for a in argv[:2] if a]
     return next((n for n in names if n.startswith("flower-") or n.startswith("flwr")), names[0] if names else "?")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a zombie has exited
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 def _signal_group(pid: int, sig: signal.Signals) -> None:
@@ -584,3 +573,25 @@ def simulate(run_config: Mapping[str, object], num_robots: int = 7,
         outcome["status"] = status
     log(logging.INFO, "Run %d ended %s (logs in %s; results in %s)", run_id, status, work_dir, run_dir)
     return status, work_dir
+
+
+def run_and_report(command: str, start: Callable[[], tuple[str, Path]]) -> int:
+    """Run ``start`` (a simulation or a deployment) and turn its outcome into the command's exit status.
+
+    0 when the run finished completed; 1 for another final status or a :class:`FlowerRunError`;
+    2 for a run config refused before Flower started; 128 + the signal number when a signal
+    stopped it (every process it started is stopped and results.json says interrupted).
+    """
+    try:
+        status, work_dir = start()
+    except Interrupted as interrupted:
+        print(f"run {interrupted}: every process it started is stopped")
+        return 128 + interrupted.signum
+    except FlowerRunError as error:
+        print(f"run failed: {error}")
+        return 1
+    except ConfigError as error:
+        print(f"mtf-grasp {command}: {error}", file=sys.stderr)
+        return 2
+    print(f"run status: {status} (Flower logs: {work_dir})")
+    return 0 if status == "finished:completed" else 1

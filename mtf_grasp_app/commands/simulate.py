@@ -8,12 +8,10 @@ status is then 128 + the signal number.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from mtf_grasp_app.commands.flower_processes import FlowerRunError, Interrupted, simulate
+from mtf_grasp_app.commands.flower_processes import run_and_report, simulate
 from mtf_grasp_app.commands.options import add_run_config_option, read_run_config_args
-from mtf_grasp_app.settings import ConfigError
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -32,18 +30,10 @@ def run(args: argparse.Namespace) -> int:
     """Run and report; exit status 1 unless the run finished completed."""
     if args.gpus_per_robot < 0:
         raise SystemExit("--gpus-per-robot must be >= 0")
-    try:
+
+    def start() -> tuple[str, Path]:
         values = read_run_config_args(args.run_config)
         values.setdefault("min-robots", args.num_robots)
-        status, work_dir = simulate(values, args.num_robots, args.cpus_per_robot, args.work_dir, args.gpus_per_robot)
-    except Interrupted as interrupted:  # every process is stopped and results.json says interrupted
-        print(f"run {interrupted}: every process it started is stopped")
-        return 128 + interrupted.signum
-    except FlowerRunError as error:
-        print(f"run failed: {error}")
-        return 1
-    except ConfigError as error:  # refused before Flower started
-        print(f"mtf-grasp simulate: {error}", file=sys.stderr)
-        return 2
-    print(f"run status: {status} (Flower logs: {work_dir})")
-    return 0 if status == "finished:completed" else 1
+        return simulate(values, args.num_robots, args.cpus_per_robot, args.work_dir, args.gpus_per_robot)
+
+    return run_and_report("simulate", start)

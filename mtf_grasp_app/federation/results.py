@@ -41,6 +41,7 @@ from typing import Any
 from flwr.app import ArrayRecord
 from flwr.common import log
 
+from mtf_grasp_app.federation.processes import pid_alive
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, atomic_write, load_torch_file, save_model, save_torch_file
 from mtf_grasp_app.settings import ConfigError, RunSettings
 
@@ -240,16 +241,6 @@ class RunFolderBusy(RuntimeError):
     """Another live process holds the run folder's lock."""
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _lock_owner(text: str) -> tuple[int | None, str]:
     """``(pid, host)`` from a lock file's ``"<pid> <host>"`` line (None when unreadable)."""
     parts = text.split()
@@ -305,7 +296,7 @@ class RunFolderLock:
         previous = os.read(fd, 256).decode(errors="replace")
         pid, host = _lock_owner(previous)
         if pid is not None and pid != os.getpid():
-            state = "no longer running" if not _pid_alive(pid) else "not holding it"
+            state = "no longer running" if not pid_alive(pid) else "not holding it"
             log(logging.WARNING, "Run folder %s: stale lock of process %d%s (%s) taken over", self.run_dir, pid,
                 f" on {host}" if host else "", state)
         os.lseek(fd, 0, os.SEEK_SET)
