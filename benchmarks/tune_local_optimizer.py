@@ -29,7 +29,11 @@ from strategies.aggregation import fednova_aggregate, fednova_extrapolation, wei
 
 
 def run_vanilla(config: dict, strategy: str, num_robots: int) -> list[tuple[float, float, float]]:
-    """(accuracy, loss, S) after every round of vanilla ``strategy`` ("fedavg", "fednova" or "fednova-convex")."""
+    """(accuracy, loss, S) after every round of vanilla ``strategy``.
+
+    ``strategy`` is "fedavg", "fednova", "fednova-convex" or "fednova-capK" (FedNova's step scaled so
+    that S is at most K).
+    """
     settings = load_settings({**config, "strategy": strategy.split("-")[0], "min-robots": num_robots})
     robots = [load_robot_data(settings, {"partition-id": i, "num-partitions": num_robots})
               for i in range(num_robots)]
@@ -46,6 +50,15 @@ def run_vanilla(config: dict, strategy: str, num_robots: int) -> list[tuple[floa
             arrays = weighted_average([u.arrays for u in updates],
                                       [w / a for w, a in zip(weights, normalisers, strict=True)])
             spread = 1.0
+        elif strategy.startswith("fednova-cap"):
+            # FedNova's step scaled back so that its weights sum to at most the cap (a server
+            # learning rate min(1, cap / S)); the direction stays FedNova's
+            cap = float(strategy.removeprefix("fednova-cap"))
+            normalisers = [u.normaliser for u in updates]
+            nova, _ = fednova_aggregate(arrays, [u.arrays for u in updates], weights, normalisers)
+            spread = fednova_extrapolation(weights, normalisers)
+            step = min(1.0, cap / spread)
+            arrays, spread = weighted_average([arrays, nova], [1.0 - step, step]), min(spread, cap)
         elif strategy == "fednova":
             normalisers = [u.normaliser for u in updates]
             arrays, _ = fednova_aggregate(arrays, [u.arrays for u in updates], weights, normalisers)

@@ -11,7 +11,7 @@ Two baselines are reported next to it, the floor any trained model must clear:
 * **fixed grasp** — always the same grasp: the crop centre, horizontal, with the training set's
   median opening (and the jaw size rule of :mod:`mtf_grasp_app.grasp.decode`).
 
-The data, model, batch size, learning rate, optimiser, seed and augmentation are a run's
+The data, model, batch size, learning rate, optimiser (and SGD's momentum), seed and augmentation are a run's
 :class:`~mtf_grasp_app.settings.RunSettings` (``--run-config`` or the flags, defaults from
 pyproject); only the centralised schedule (:class:`CentralSchedule`: epochs, per-epoch learning-rate
 schedule, zoom) is its own.
@@ -163,7 +163,7 @@ def _train_epochs(net: torch.nn.Module, settings: RunSettings, schedule: Central
     for epoch in range(1, schedule.epochs + 1):
         epoch_lr = epoch_learning_rate(settings.lr, schedule.lr_schedule, epoch, schedule.epochs)
         stats = train_local(net, train_set, epochs=1, batch_size=settings.batch_size, lr=epoch_lr,
-                            seed=settings.seed + epoch, optimizer=settings.optimizer)
+                            seed=settings.seed + epoch, optimizer=settings.optimizer, momentum=settings.momentum)
         result = evaluate(net, test_set, batch_size=schedule.eval_batch_size)
         history.append({"epoch": epoch, "train_loss": stats.loss, "test_loss": result.loss,
                         "test_accuracy": result.accuracy, "seconds": stats.seconds, "lr": epoch_lr})
@@ -180,7 +180,7 @@ def train_central(settings: RunSettings, schedule: CentralSchedule | None = None
     ----------
     settings : RunSettings
         The run's data (``settings.data``), ``model``, ``batch_size``, ``lr``, ``optimizer``,
-        ``augment`` and ``seed`` (which seeds the split, the weights, the shuffling and the
+        ``momentum`` (SGD's), ``augment`` and ``seed`` (which seeds the split, the weights, the shuffling and the
         augmentation).
     schedule : CentralSchedule, optional
         Epochs, learning-rate schedule and zoom (default ``CentralSchedule()``).
@@ -230,7 +230,7 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
 
 #: Run-config keys the command offers as flags (the rest via --run-config).
 _SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
-                  "optimizer", "seed", "split", "test-fraction", "augment")
+                  "optimizer", "momentum", "seed", "split", "test-fraction", "augment")
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

@@ -153,3 +153,15 @@ def test_defaults_come_from_the_run_settings_and_the_schedule(tiny_dataset: Path
     defaults = RunSettings()
     assert result.config["model"] == defaults.model and result.config["lr"] == defaults.lr
     assert result.config["central-epochs"] == 0 and result.config["central-lr-schedule"] == "cosine"
+
+
+def test_sgd_momentum_reaches_the_central_training(tiny_dataset: Path):
+    """``momentum`` is a run setting the robots train with; central training must use it too."""
+    def final_loss(momentum: float) -> float:
+        settings = load_settings({"data-dir": str(tiny_dataset), "image-size": 32, "crop-size": 64, "batch-size": 4,
+                                  "test-fraction": 0.2, "optimizer": "sgd", "lr": 0.01, "momentum": momentum})
+        result = train_central(settings, CentralSchedule(epochs=2, lr_schedule="constant"))
+        assert result.config["momentum"] == momentum
+        return result.epochs[-1]["train_loss"]
+
+    assert final_loss(0.9) != final_loss(0.0)
