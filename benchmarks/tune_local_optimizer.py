@@ -31,8 +31,8 @@ from strategies.aggregation import fednova_aggregate, fednova_extrapolation, wei
 def run_vanilla(config: dict, strategy: str, num_robots: int) -> list[tuple[float, float, float]]:
     """(accuracy, loss, S) after every round of vanilla ``strategy``.
 
-    ``strategy`` is "fedavg", "fednova", "fednova-convex" or "fednova-capK" (FedNova's step scaled so
-    that S is at most K).
+    ``strategy`` is "fedavg", "fednova" (the paper's step) or "fednova-capK" (the step bounded so
+    that S is at most K: ``fednova-max-extrapolation = K``; K = 1 never extrapolates).
     """
     settings = load_settings({**config, "strategy": strategy.split("-")[0], "min-robots": num_robots})
     robots = [load_robot_data(settings, {"partition-id": i, "num-partitions": num_robots})
@@ -43,26 +43,14 @@ def run_vanilla(config: dict, strategy: str, num_robots: int) -> list[tuple[floa
         updates = [train_robot(settings, robot, arrays, settings.local_epochs, server_round, Phase.LOCAL)
                    for robot in robots]
         weights = [robot.num_examples for robot in robots]
-        if strategy == "fednova-convex":
-            # FedNova's weights p_i on the normalised updates with the server step that does not
-            # extrapolate: tau_eff = 1 / sum_i p_i / a_i, so the new model is sum_i c_i x_i, c_i ~ p_i / a_i
+        if strategy.startswith("fednova"):
+            # "fednova-capK": FedNova's step bounded so that its weights sum to at most K
+            # (max_extrapolation, the run config's fednova-max-extrapolation); "fednova": the paper's
+            bound = float(strategy.removeprefix("fednova-cap")) if strategy.startswith("fednova-cap") else None
             normalisers = [u.normaliser for u in updates]
-            arrays = weighted_average([u.arrays for u in updates],
-                                      [w / a for w, a in zip(weights, normalisers, strict=True)])
-            spread = 1.0
-        elif strategy.startswith("fednova-cap"):
-            # FedNova's step scaled back so that its weights sum to at most the cap (a server
-            # learning rate min(1, cap / S)); the direction stays FedNova's
-            cap = float(strategy.removeprefix("fednova-cap"))
-            normalisers = [u.normaliser for u in updates]
-            nova, _ = fednova_aggregate(arrays, [u.arrays for u in updates], weights, normalisers)
+            arrays, _ = fednova_aggregate(arrays, [u.arrays for u in updates], weights, normalisers, bound)
             spread = fednova_extrapolation(weights, normalisers)
-            step = min(1.0, cap / spread)
-            arrays, spread = weighted_average([arrays, nova], [1.0 - step, step]), min(spread, cap)
-        elif strategy == "fednova":
-            normalisers = [u.normaliser for u in updates]
-            arrays, _ = fednova_aggregate(arrays, [u.arrays for u in updates], weights, normalisers)
-            spread = fednova_extrapolation(weights, normalisers)
+            spread = spread if bound is None else min(spread, bound)
         else:
             arrays, spread = weighted_average([u.arrays for u in updates], weights), 1.0
         stats = evaluate_arrays(settings, arrays, robots[0].test)

@@ -29,6 +29,7 @@ from .protocol import (
     CLIP_NORM,
     CONFIG_KEY,
     EPOCHS,
+    MAX_EXTRAPOLATION,
     NORMALISER,
     NUM_EXAMPLES,
     REPLIES,
@@ -59,6 +60,7 @@ class RoundHost(Protocol):
     robust: str | None
     trim_fraction: float
     clip_norm: float | None
+    max_extrapolation: float | None
     limits: ReplyLimits
     top_epochs: int
     low_epochs: int
@@ -283,6 +285,8 @@ class RoundRun:
             cfg[TRIM_FRACTION] = self.strategy.trim_fraction
             if self.strategy.clip_norm is not None:
                 cfg[CLIP_NORM] = self.strategy.clip_norm
+        if self.strategy.max_extrapolation is not None and self.strategy.aggregation == "fednova":
+            cfg[MAX_EXTRAPOLATION] = self.strategy.max_extrapolation
         content = RecordDict({CONFIG_KEY: cfg})
         for index, update in enumerate(group.member_updates_in_order()):
             content[member_key(index)] = update.arrays
@@ -308,6 +312,7 @@ class RoundRun:
             self.strategy.robust,
             self.strategy.clip_norm,
             self.strategy.trim_fraction,
+            self.strategy.max_extrapolation,
         )
         return Update(group.top, arrays, sum(u.num_examples for u in updates),
                       group.seed_normaliser + tau_eff, MetricRecord())
@@ -406,8 +411,9 @@ class RoundRun:
         normalisers = [group.own_claim[1]] + [u.normaliser for u in members]
         if sum(weights) == 0:
             return TrainClaim(num_examples=0, source="the sum of the updates it aggregates")
+        bound = self.strategy.max_extrapolation if self.strategy.aggregation == "fednova" else None
         return TrainClaim(num_examples=sum(weights), source="the sum of the updates it aggregates",
-                          normaliser=group.seed_normaliser + effective_steps(weights, normalisers))
+                          normaliser=group.seed_normaliser + effective_steps(weights, normalisers, bound))
 
     def stop_if_handler_missing(self, sent: Sent, reason: str) -> None:
         """A ClientApp without the handler a message needs fails the same way every round: stop now."""

@@ -12,6 +12,15 @@ This is a sum, not a normalised mean: dividing by ``sum_i p_i / a_i`` (what a we
 helper does) would turn ``tau_eff`` into a harmonic mean and shrink the step. With equal ``a_i``
 the update is exactly FedAvg's.
 
+The weights FedNova gives the updates ``x_i - x`` sum to ``S = tau_eff * sum_i p_i / a_i >= 1``
+(:func:`fednova_extrapolation`). Where local training saturates -- every client ends near one point
+``x*`` whatever its step count -- the new model is ``x + S (x* - x)``, so the distance to ``x*`` is
+multiplied by ``|1 - S|`` each round: it shrinks only while ``S < 2``. Under strong quantity skew at
+fixed epochs ``S`` is 2-4 and FedNova diverges. ``max_extrapolation = K`` bounds the step: when
+``S > K``, ``tau_eff`` becomes ``K / sum_i p_i / a_i`` (the direction ``sum_i p_i (x_i - x) / a_i``
+is unchanged). FedNova's objective consistency holds for any ``tau_eff`` (it only sets the size of
+the server step, Wang et al. 2020, Sec. 4); None keeps the paper's ``sum_i p_i a_i``.
+
 Robust aggregation (opt-in, ``robust=`` of :func:`aggregate_updates`), for a tier in which one
 client may send a poisoned model. Each rule combines the clients' updates ``d_i = x_i - x``
 (FedNova: the normalised updates ``(x_i - x) / a_i``, then scaled by ``tau_eff``):
@@ -48,6 +57,7 @@ from flwr.app import Array, ArrayRecord
 __all__ = [
     "weighted_average",
     "effective_steps",
+    "check_max_extrapolation",
     "fednova_aggregate",
     "fednova_extrapolation",
     "fednova_normaliser",
@@ -91,13 +101,29 @@ def _proportions(weights: Sequence[float]) -> list[float]:
     return [float(w) / total for w in weights]
 
 
-def effective_steps(weights: Sequence[float], normalisers: Sequence[float]) -> float:
+def effective_steps(weights: Sequence[float], normalisers: Sequence[float],
+                    max_extrapolation: float | None = None) -> float:
     """``tau_eff = sum_i p_i a_i`` with ``p_i = w_i / sum w``: the steps an aggregate stands for.
 
+    With ``max_extrapolation = K``, FedNova's bounded step: ``K / sum_i p_i / a_i`` where that is
+    smaller, i.e. where :func:`fednova_extrapolation` exceeds ``K`` (see the module docstring).
     The same arithmetic as :func:`aggregate_updates`, so a server can recompute what a relay reports.
     """
     proportions = _proportions(weights)
-    return float(sum(p * a for p, a in zip(proportions, normalisers, strict=True)))
+    tau_eff = float(sum(p * a for p, a in zip(proportions, normalisers, strict=True)))
+    if max_extrapolation is None:
+        return tau_eff
+    check_max_extrapolation(max_extrapolation)
+    inverse = float(sum(p / a for p, a in zip(proportions, normalisers, strict=True) if a > 0))
+    return tau_eff if inverse == 0 else min(tau_eff, max_extrapolation / inverse)
+
+
+def check_max_extrapolation(max_extrapolation: float) -> float:
+    """``max_extrapolation`` as a float, or ValueError: a real number ``>= 1`` (1 never extrapolates)."""
+    if isinstance(max_extrapolation, bool) or not isinstance(max_extrapolation, (int, float)) \
+            or not math.isfinite(max_extrapolation) or max_extrapolation < 1:
+        raise ValueError(f"max_extrapolation must be a finite number >= 1 (or None), got {max_extrapolation!r}")
+    return float(max_extrapolation)
 
 
 def fednova_extrapolation(weights: Sequence[float], normalisers: Sequence[float]) -> float:
@@ -145,6 +171,7 @@ def fednova_aggregate(
     records: Sequence[ArrayRecord],
     weights: Sequence[float],
     normalisers: Sequence[float],
+    max_extrapolation: float | None = None,
 ) -> tuple[ArrayRecord, float]:
     """FedNova: ``x + tau_eff * sum_i p_i (x_i - x) / a_i`` with ``tau_eff = sum_i p_i a_i``.
 
@@ -160,11 +187,14 @@ def fednova_aggregate(
         ``a_i = ||a_i||_1`` (the number of local steps for plain SGD; see
         :func:`fednova_normaliser`). A client that took no step (``a_i = 0``) contributes no
         change and no weight to ``tau_eff``.
+    max_extrapolation : float, optional
+        ``K >= 1``: ``tau_eff`` is lowered so that the weights of the updates sum to at most ``K``
+        (:func:`effective_steps`). None (the default) is the FedNova paper's step.
 
     Returns
     -------
     tuple of (ArrayRecord, float)
-        The new model and ``tau_eff``.
+        The new model and the ``tau_eff`` it applied.
     """
     proportions = _proportions(weights)
     if len(normalisers) != len(records):
@@ -172,7 +202,7 @@ def fednova_aggregate(
     if any(a < 0 for a in normalisers):
         raise ValueError(f"FedNova normalisers must be >= 0, got {list(normalisers)}")
     base = _as_float64(reference)
-    tau_eff = float(sum(p * a for p, a in zip(proportions, normalisers, strict=True)))
+    tau_eff = effective_steps(weights, normalisers, max_extrapolation)
     direction = {key: np.zeros_like(value) for key, value in base.items()}
     for record, p, a in zip(records, proportions, normalisers, strict=True):
         if a == 0:
@@ -360,12 +390,13 @@ def _robust_aggregate(
     robust: str,
     clip_norm: float | None,
     trim_fraction: float,
+    max_extrapolation: float | None,
 ) -> tuple[ArrayRecord, float]:
     """:func:`aggregate_updates` with a robust rule in place of the weighted sum."""
     proportions = _proportions(weights)
     if len(normalisers) != len(records):
         raise ValueError(f"{len(records)} updates but {len(normalisers)} normalisers")
-    tau_eff = float(sum(p * a for p, a in zip(proportions, normalisers, strict=True)))
+    tau_eff = effective_steps(weights, normalisers, max_extrapolation if aggregation == "fednova" else None)
     base = _as_float64(reference)
     float_keys = {key for key, array in reference.items() if np.issubdtype(np.dtype(array.dtype), np.floating)}
     deltas = [{key: value - base[key] for key, value in _as_float64(record).items()} for record in records]
@@ -397,6 +428,7 @@ def aggregate_updates(
     robust: str | None = None,
     clip_norm: float | None = None,
     trim_fraction: float = DEFAULT_TRIM_FRACTION,
+    max_extrapolation: float | None = None,
 ) -> tuple[ArrayRecord, float]:
     """Aggregate models that all started from ``reference``, by FedAvg or FedNova.
 
@@ -404,14 +436,14 @@ def aggregate_updates(
     for (the same for both rules), which a relaying tier adds to its own steps. ``robust``
     (``"clip"``, ``"trimmed-mean"`` or ``"median"``, see the module docstring) replaces the
     weighted sum of the updates by a robust combination; None (the default) is the plain rule.
+    ``max_extrapolation`` bounds FedNova's step (:func:`fednova_aggregate`; FedAvg's weights
+    always sum to 1, so it changes nothing there).
     """
     if robust is not None:
         return _robust_aggregate(reference, records, weights, normalisers, aggregation, robust, clip_norm,
-                                 trim_fraction)
+                                 trim_fraction, max_extrapolation)
     if aggregation == "fednova":
-        return fednova_aggregate(reference, records, weights, normalisers)
+        return fednova_aggregate(reference, records, weights, normalisers, max_extrapolation)
     if aggregation == "fedavg":
-        proportions = _proportions(weights)
-        tau_eff = float(sum(p * a for p, a in zip(proportions, normalisers, strict=True)))
-        return weighted_average(records, weights), tau_eff
+        return weighted_average(records, weights), effective_steps(weights, normalisers)
     raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")

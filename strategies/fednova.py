@@ -15,7 +15,7 @@ from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords
 
-from .aggregation import fednova_aggregate, fednova_extrapolation, model_problem
+from .aggregation import check_max_extrapolation, fednova_aggregate, fednova_extrapolation, model_problem
 from .claims import ReplyLimits
 from .replies import Rejection, screen_train_replies
 
@@ -34,12 +34,18 @@ class FedNova(FedAvg):
     (:attr:`last_model_refused`) and the previous one kept.
 
     Parameters are those of :class:`flwr.serverapp.strategy.FedAvg`, plus ``limits`` (a
-    :class:`~strategies.claims.ReplyLimits`, default ``ReplyLimits()``).
+    :class:`~strategies.claims.ReplyLimits`, default ``ReplyLimits()``) and ``max_extrapolation``
+    (None, the paper's step, or ``K >= 1``: ``tau_eff`` lowered so that the weights of the updates
+    sum to at most ``K``; see :mod:`strategies.aggregation`. Under quantity skew at fixed epochs
+    the paper's step diverges once local training saturates; ``K = 1.5`` keeps every such round
+    contracting, ``|1 - S| <= 0.5``).
     """
 
-    def __init__(self, *args, limits: ReplyLimits | None = None, **kwargs) -> None:  # noqa: D107
+    def __init__(self, *args, limits: ReplyLimits | None = None, max_extrapolation: float | None = None,
+                 **kwargs) -> None:  # noqa: D107
         super().__init__(*args, **kwargs)
         self.limits = limits or ReplyLimits()
+        self.max_extrapolation = None if max_extrapolation is None else check_max_extrapolation(max_extrapolation)
         self.last_model_refused: str | None = None
         self._current_arrays: ArrayRecord | None = None
         self.last_rejections: list[Rejection] = []
@@ -48,7 +54,8 @@ class FedNova(FedAvg):
 
     def summary(self) -> None:
         """Log summary configuration of the strategy."""
-        log(INFO, "\t├──> Aggregation: FedNova (tau_eff = sum_i p_i a_i)")
+        bound = "" if self.max_extrapolation is None else f", at most {self.max_extrapolation:g} / sum_i p_i / a_i"
+        log(INFO, "\t├──> Aggregation: FedNova (tau_eff = sum_i p_i a_i%s)", bound)
         super().summary()
 
     def configure_train(
@@ -78,10 +85,13 @@ class FedNova(FedAvg):
             [u.arrays for u in updates],
             [u.num_examples for u in updates],
             [u.normaliser for u in updates],
+            self.max_extrapolation,
         )
-        self.last_extrapolation = fednova_extrapolation([u.num_examples for u in updates],
-                                                        [u.normaliser for u in updates])
-        self.log_extrapolation(server_round, self.last_extrapolation)
+        paper_extrapolation = fednova_extrapolation([u.num_examples for u in updates],
+                                                    [u.normaliser for u in updates])
+        self.last_extrapolation = (paper_extrapolation if self.max_extrapolation is None
+                                   else min(paper_extrapolation, self.max_extrapolation))
+        self.log_extrapolation(server_round, paper_extrapolation)
         self.last_model_refused = model_problem(arrays, self.limits.max_abs_weight)
         if self.last_model_refused is not None:
             log(WARNING, "aggregate_train: the new model is refused (%s); the previous one is kept",
@@ -95,15 +105,20 @@ class FedNova(FedAvg):
         return arrays, metrics
 
     def log_extrapolation(self, server_round: int, extrapolation: float) -> None:
-        """Log ``S`` (:func:`~strategies.aggregation.fednova_extrapolation`), a warning from 1.5 on.
+        """Log ``S`` of the paper's step (:func:`~strategies.aggregation.fednova_extrapolation`), a warning from 1.5 on.
 
         ``S`` well above 1 means the clients' step counts differ a lot (e.g. quantity skew at fixed
-        epochs): the aggregate then leaves the clients' models behind by ``S - 1`` times their mean
-        update whenever local training saturates, and rounds can diverge unless ``lr * tau_eff`` is
-        small. Override to change the threshold or silence it.
+        epochs): the paper's step then leaves the clients' models behind by ``S - 1`` times their
+        mean update whenever local training saturates, and rounds diverge once ``S >= 2`` unless
+        ``lr * tau_eff`` is small. With ``max_extrapolation`` the step applied is bounded (logged
+        at INFO). Override to change the threshold or silence it.
         """
+        if self.max_extrapolation is not None and extrapolation > self.max_extrapolation:
+            log(INFO, "aggregate_train: round %d, FedNova's step bounded: the updates weigh %.2fx (the paper's "
+                "step: %.2fx; FedAvg: 1x; tau_eff %.1f)", server_round, self.max_extrapolation, extrapolation,
+                self.last_tau_eff or 0.0)
+            return
         level = WARNING if extrapolation >= 1.5 else INFO
         log(level, "aggregate_train: round %d, FedNova weights the updates %.2fx (FedAvg: 1x; tau_eff %.1f)%s",
             server_round, extrapolation, self.last_tau_eff or 0.0,
             " -- uneven step counts: the aggregate extrapolates past the clients' models" if level == WARNING else "")
-

@@ -64,7 +64,14 @@ from flwr.serverapp.strategy.strategy_utils import aggregate_metricrecords, log_
 
 from ._checks import check_choice, check_integer, check_real
 from ._rounds import RoundRun, train_message
-from .aggregation import AGGREGATIONS, DEFAULT_TRIM_FRACTION, ROBUST_RULES, aggregate_updates, model_problem
+from .aggregation import (
+    AGGREGATIONS,
+    DEFAULT_TRIM_FRACTION,
+    ROBUST_RULES,
+    aggregate_updates,
+    check_max_extrapolation,
+    model_problem,
+)
 from .claims import ReplyLimits, check_evaluation_metrics
 from .errors import NotEnoughUpdates, ProtocolError
 from .nodes import evaluate_robots, query_robots, screen_reports, send_and_receive, wait_for_nodes
@@ -166,6 +173,12 @@ class MTFGrasp(Strategy):
         each aggregation.
     trim_fraction : float (default: 0.2)
         ``robust="trimmed-mean"``'s share of values dropped at each end, in ``[0, 0.5)``.
+    max_extrapolation : float, optional
+        With ``aggregation="fednova"``, ``K >= 1`` bounds FedNova's step at both tiers: ``tau_eff``
+        is lowered so that the weights of the updates sum to at most ``K``
+        (:func:`strategies.aggregation.effective_steps`; the relays are told in the
+        ``train.aggregate`` config). None (the default) is the FedNova paper's step. No effect
+        with FedAvg, whose weights always sum to 1.
     """
 
     def __init__(
@@ -195,6 +208,7 @@ class MTFGrasp(Strategy):
         robust: str | None = None,
         clip_norm: float | None = None,
         trim_fraction: float = DEFAULT_TRIM_FRACTION,
+        max_extrapolation: float | None = None,
     ) -> None:
         owner = type(self).__name__
         self.num_top = check_integer(owner, "num_top", num_top, 1)
@@ -248,6 +262,10 @@ class MTFGrasp(Strategy):
         self.trim_fraction = check_real(owner, "trim_fraction", trim_fraction, 0.0)
         if not self.trim_fraction < 0.5:
             raise ValueError(f"{owner}: trim_fraction must be < 0.5, got {trim_fraction}")
+        try:
+            self.max_extrapolation = None if max_extrapolation is None else check_max_extrapolation(max_extrapolation)
+        except ValueError as error:
+            raise ValueError(f"{owner}: {error}") from None
         self.excluded: dict[str, str] = {}  # robot -> why it was left out of the ranking
         self.history: list[RoundOutcome] = []
         self._current_arrays: ArrayRecord | None = None
@@ -261,8 +279,10 @@ class MTFGrasp(Strategy):
             self.num_top, self.top_epochs, self.low_epochs, self.num_inner_rounds)
         log(INFO, "\t├──> Importance: %.2f·DDS + %.2f·DQS, grouping '%s'",
             self.lambda_dds, self.lambda_dqs, self.grouping)
-        log(INFO, "\t└──> Aggregation: %s%s at both tiers, groups aggregated on the %s", self.aggregation,
+        log(INFO, "\t└──> Aggregation: %s%s%s at both tiers, groups aggregated on the %s", self.aggregation,
             "" if self.robust is None else f" ({self.robust})",
+            "" if self.max_extrapolation is None or self.aggregation != "fednova"
+            else f" (step bounded: updates weigh at most {self.max_extrapolation:g}x)",
             "top-level robot" if self.relay == Relay.CLIENT else "server")
 
     # ------------------------------------------------------------------ ranking
@@ -347,6 +367,7 @@ class MTFGrasp(Strategy):
             self.robust,
             self.clip_norm,
             self.trim_fraction,
+            self.max_extrapolation,
         )
         metrics = MetricRecord({"num-groups": len(results), "tau-eff": tau_eff,
                                 NUM_EXAMPLES: sum(r.num_examples for r in results)})

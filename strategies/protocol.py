@@ -20,7 +20,8 @@ message type              ClientApp's job
                           message (``member-<k>`` ArrayRecords, ``member-<k>`` MetricRecords) by
                           ``config["aggregation"]`` ("fedavg" or "fednova") and, when present,
                           the robust rule ``config["robust"]`` (with ``clip-norm``,
-                          ``trim-fraction``), reply the group model
+                          ``trim-fraction``) and FedNova's bound ``config["max-extrapolation"]``,
+                          reply the group model
 ``evaluate``              evaluate ``arrays`` (or the robot's last local model when
                           ``config["model"] == "local"``), reply ``accuracy``, ``loss``,
                           ``num-examples``
@@ -47,6 +48,7 @@ __all__ = [
     "ROBUST",
     "CLIP_NORM",
     "TRIM_FRACTION",
+    "MAX_EXTRAPOLATION",
     "QUERY",
     "TRAIN",
     "TRAIN_TOP",
@@ -81,6 +83,8 @@ AGGREGATION = "aggregation"
 ROBUST = "robust"
 CLIP_NORM = "clip-norm"
 TRIM_FRACTION = "trim-fraction"
+# train.aggregate only, and only when the strategy bounds FedNova's step: the relay bounds it too
+MAX_EXTRAPOLATION = "max-extrapolation"
 
 # Message types
 QUERY = "query"

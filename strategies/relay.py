@@ -18,7 +18,7 @@ import math
 
 from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 
-from .aggregation import DEFAULT_TRIM_FRACTION, ROBUST_RULES, aggregate_updates, check_update
+from .aggregation import DEFAULT_TRIM_FRACTION, ROBUST_RULES, aggregate_updates, check_max_extrapolation, check_update
 from .claims import reported_count, reported_real
 from .protocol import (
     AGGREGATION,
@@ -26,6 +26,7 @@ from .protocol import (
     CLIP_NORM,
     CONFIG_KEY,
     EPOCHS,
+    MAX_EXTRAPOLATION,
     METRICS_KEY,
     NORMALISER,
     NUM_EXAMPLES,
@@ -36,7 +37,7 @@ from .protocol import (
 )
 
 __all__ = ["aggregate_group", "aggregate_reply", "keep_own", "keep_seed", "kept_seed", "local_epochs",
-           "read_member_updates", "robust_rule"]
+           "max_extrapolation_of", "read_member_updates", "robust_rule"]
 
 # context.state keys of the relay: the seed (train.top) and the robot's own continued model (train.group)
 SEED, OWN = "mtf-seed", "mtf-own"
@@ -141,6 +142,20 @@ def robust_rule(content: RecordDict) -> tuple[str | None, float | None, float]:
             reported_real(TRIM_FRACTION, trim_fraction, 0.0, 0.5))
 
 
+def max_extrapolation_of(content: RecordDict) -> float | None:
+    """FedNova's bound a ``train.aggregate`` message asks for (``max-extrapolation``), or None.
+
+    A value that is not a finite number ``>= 1`` is a ValueError naming the key.
+    """
+    config = content.config_records.get(CONFIG_KEY)
+    if config is None or MAX_EXTRAPOLATION not in config:
+        return None
+    try:
+        return check_max_extrapolation(config[MAX_EXTRAPOLATION])
+    except ValueError as error:
+        raise ValueError(f"config {MAX_EXTRAPOLATION!r}: {error}") from None
+
+
 def aggregate_group(
     content: RecordDict,
     seed: ArrayRecord,
@@ -156,9 +171,10 @@ def aggregate_group(
     ``normaliser`` ``seed_normaliser + tau_eff`` (the relayed model's effective steps from the
     global model; see :mod:`strategies.mtf_grasp`). The message's config says whether a robust
     rule replaces the weighted sum (:func:`robust_rule`), as the strategy's ``robust`` does on the
-    server.
+    server, and whether FedNova's step is bounded (:func:`max_extrapolation_of`).
     """
     robust, clip_norm, trim_fraction = robust_rule(content)
+    max_extrapolation = max_extrapolation_of(content)
     members = read_member_updates(content)
     for arrays, _, _ in members:
         if (problem := check_update(seed, arrays)) is not None:
@@ -167,7 +183,7 @@ def aggregate_group(
     weights = [own_num_examples] + [m[1] for m in members]
     normalisers = [own_normaliser] + [m[2] for m in members]
     group_model, tau_eff = aggregate_updates(seed, records, weights, normalisers, aggregation, robust, clip_norm,
-                                             trim_fraction)
+                                             trim_fraction, max_extrapolation)
     metrics = MetricRecord(
         {
             NUM_EXAMPLES: int(sum(weights)),

@@ -9,6 +9,7 @@ from flwr.app import Array, ArrayRecord
 from strategies.aggregation import (
     aggregate_updates,
     check_update,
+    effective_steps,
     fednova_aggregate,
     fednova_extrapolation,
     fednova_normaliser,
@@ -138,3 +139,54 @@ def test_fednova_diverges_where_local_training_saturates_and_fedavg_does_not():
     assert abs(nova - c) == pytest.approx(abs(1 - extrapolation) ** 10 * abs(0.0 - c), rel=1e-2)
     assert abs(nova - c) > 10 * abs(0.0 - c)  # ten rounds: 13x further from c than the start
     assert avg == pytest.approx(c, abs=1e-3)
+
+
+def test_bounded_step_by_hand():
+    # S = 2.296 > 1.5: tau_eff = 1.5 / (0.8 / 120 + 0.2 / 12) = 64.29 instead of 98.4
+    inverse = 0.8 / 120 + 0.2 / 12
+    assert effective_steps(SKEWED_WEIGHTS, SKEWED_STEPS) == pytest.approx(98.4)
+    assert effective_steps(SKEWED_WEIGHTS, SKEWED_STEPS, max_extrapolation=1.5) == pytest.approx(1.5 / inverse)
+    assert effective_steps(SKEWED_WEIGHTS, SKEWED_STEPS, max_extrapolation=3.0) == pytest.approx(98.4)  # S < 3
+    assert effective_steps(SKEWED_WEIGHTS, SKEWED_STEPS, max_extrapolation=1.0) == pytest.approx(1 / inverse)
+    assert effective_steps([1, 1], [0, 0], max_extrapolation=1.5) == 0.0  # nobody moved: nothing to bound
+    for bad in (0.5, 0, float("inf"), float("nan"), True, "1.5"):
+        with pytest.raises(ValueError, match="max_extrapolation"):
+            effective_steps(SKEWED_WEIGHTS, SKEWED_STEPS, max_extrapolation=bad)
+
+
+def test_bounded_fednova_keeps_the_direction_and_scales_the_step():
+    x = rec(w=np.float64([0.0, 0.0]))
+    models = [rec(w=np.float64([4.0, 0.0])), rec(w=np.float64([0.0, 1.0]))]
+    weights, steps = [3, 1], [4, 1]
+    # p = (3/4, 1/4); direction sum p (x_i - x) / a_i = (3/4, 1/4); tau_eff = 13/4; S = 13/4 * 7/16 = 91/64
+    paper, tau = fednova_aggregate(x, models, weights, steps)
+    assert tau == pytest.approx(13 / 4)
+    np.testing.assert_allclose(paper["w"].numpy(), [13 / 4 * 3 / 4, 13 / 4 * 1 / 4])
+    bounded, tau = fednova_aggregate(x, models, weights, steps, max_extrapolation=1.2)
+    assert tau == pytest.approx(1.2 / (7 / 16))
+    np.testing.assert_allclose(bounded["w"].numpy(), [1.2 / (7 / 16) * 3 / 4, 1.2 / (7 / 16) * 1 / 4])
+    # the weights on the updates x_i - x now sum to 1.2: c_i = p_i tau / a_i
+    assert (0.75 / 4 + 0.25 / 1) * tau == pytest.approx(1.2)
+    same, _ = fednova_aggregate(x, models, weights, steps, max_extrapolation=1.5)  # S = 1.42 < 1.5
+    np.testing.assert_array_equal(same["w"].numpy(), paper["w"].numpy())
+    # aggregate_updates takes the same bound, and ignores it for FedAvg (whose weights sum to 1)
+    via, tau_via = aggregate_updates(x, models, weights, steps, "fednova", max_extrapolation=1.2)
+    np.testing.assert_array_equal(via["w"].numpy(), bounded["w"].numpy())
+    assert tau_via == tau
+    avg, _ = aggregate_updates(x, models, weights, steps, "fedavg", max_extrapolation=1.2)
+    np.testing.assert_array_equal(avg["w"].numpy(), weighted_average(models, weights)["w"].numpy())
+    robust, _ = aggregate_updates(x, models, weights, steps, "fednova", robust="clip", clip_norm=100.0,
+                                  max_extrapolation=1.2)
+    np.testing.assert_allclose(robust["w"].numpy(), bounded["w"].numpy())
+
+
+def test_bounded_fednova_converges_where_the_papers_step_diverges():
+    """The saturated federation of the test above: with S bounded at 1.5 each round multiplies the error by 0.5."""
+    c, lr = 1.0, 0.5
+    nova = 0.0
+    for _ in range(10):
+        nova_locals = [rec(w=np.float64([c + (1 - lr) ** t * (nova - c)])) for t in SKEWED_STEPS]
+        out, _ = fednova_aggregate(rec(w=np.float64([nova])), nova_locals, SKEWED_WEIGHTS, SKEWED_STEPS,
+                                   max_extrapolation=1.5)
+        nova = float(out["w"].numpy()[0])
+    assert abs(nova - c) == pytest.approx(0.5 ** 10, rel=1e-2)

@@ -176,6 +176,59 @@ def test_fednova_by_hand_on_toy_app():
     assert not np.isclose(expected, (p * delta).sum())
 
 
+def test_bounded_fednova_by_hand_on_toy_app():
+    # Prepare: the same round with FedNova's step bounded so that the updates weigh at most 1.1x
+    nova = FedNova(min_available_nodes=N, max_extrapolation=1.1)
+    p = np.array([size(i) for i in range(N)], dtype=float)
+    p /= p.sum()
+    tau = np.array([2 * toy_app.ROBOTS[i][1] for i in range(N)], dtype=float)
+    delta = np.array([trained(0.0, i, 2) for i in range(N)])
+    assert (p * tau).sum() * (p / tau).sum() > 1.1  # the paper's step weighs them more: the bound acts
+    expected = 1.1 / (p / tau).sum() * (p * delta / tau).sum()
+
+    # Execute
+    result = run(nova, grid_for(), epochs=2)
+
+    # Assert
+    np.testing.assert_allclose(result.arrays["w"].numpy(), np.full(3, expected), rtol=1e-5)
+    assert nova.last_extrapolation == pytest.approx(1.1)
+    assert nova.last_tau_eff == pytest.approx(1.1 / (p / tau).sum())
+
+
+@pytest.mark.parametrize("bound", [0.5, float("nan"), "2"])
+def test_fednova_refuses_a_bound_below_one(bound):
+    with pytest.raises(ValueError, match="max_extrapolation"):
+        FedNova(max_extrapolation=bound)
+    with pytest.raises(ValueError, match="^MTFGrasp: max_extrapolation"):
+        MTFGrasp(num_top=2, min_nodes=N, aggregation="fednova", max_extrapolation=bound)
+
+
+def test_relays_bound_fednovas_step_as_the_server_does():
+    # Prepare: MTF-Grasp-Nova with the strongest bound, groups aggregated by the top-level robots
+    # (told in the train.aggregate config) and, for comparison, on the server
+    def run_mtf(relay: bool, max_extrapolation: float | None):
+        strategy = MTFGrasp(num_top=2, min_nodes=N, aggregation="fednova", relay="client" if relay else "server",
+                            max_extrapolation=max_extrapolation)
+        grid = grid_for(relay=relay)
+        return strategy, grid, run(strategy, grid, rounds=2)
+
+    # Execute
+    relayed, grid, bounded = run_mtf(True, 1.0)
+    _, _, on_server = run_mtf(False, 1.0)
+    _, plain_grid, paper = run_mtf(True, None)
+
+    # Assert: the relays read the bound, their group models (and the normalisers they report,
+    # which the server recomputes: no failure) are the server's own
+    aggregates = [m for m in grid.delivered if m.metadata.message_type == "train.aggregate"]
+    assert aggregates and all(m.content["config"]["max-extrapolation"] == 1.0 for m in aggregates)
+    assert all(not outcome.failures for outcome in relayed.history)
+    for key in ("w", "b"):
+        np.testing.assert_allclose(bounded.arrays[key].numpy(), on_server.arrays[key].numpy(), rtol=1e-6)
+    assert not np.allclose(bounded.arrays["w"].numpy(), paper.arrays["w"].numpy())  # the bound acted
+    plain_aggregates = [m for m in plain_grid.delivered if m.metadata.message_type == "train.aggregate"]
+    assert all("max-extrapolation" not in m.content["config"] for m in plain_aggregates)
+
+
 def test_foreign_client_app_with_plain_train_and_query():
     # Prepare: relay=False, the toy app has only @app.train() and @app.query()
     grid = grid_for(relay=False)

@@ -9,7 +9,7 @@ from flwr.clientapp import ClientApp
 
 from strategies.local_grid import LocalGrid
 from strategies.mtf_grasp import MTFGrasp
-from strategies.relay import aggregate_reply, keep_own, keep_seed, kept_seed, local_epochs
+from strategies.relay import aggregate_reply, keep_own, keep_seed, kept_seed, local_epochs, max_extrapolation_of
 from tests.strategies import toy_app
 
 N = 7
@@ -89,3 +89,14 @@ def test_relay_handlers_out_of_order_say_so():
     # Execute / Assert
     with pytest.raises(RuntimeError, match="nothing kept for train.group: the relay handlers must run in order"):
         kept_seed(context)
+
+
+def test_the_relay_checks_the_bound_it_is_sent():
+    def content(**config):
+        return RecordDict({"config": ConfigRecord(config)})
+
+    assert max_extrapolation_of(content()) is None
+    assert max_extrapolation_of(content(**{"max-extrapolation": 1.5})) == 1.5
+    for bad in (0.5, float("inf"), "1.5"):
+        with pytest.raises(ValueError, match="config 'max-extrapolation': max_extrapolation must be"):
+            max_extrapolation_of(content(**{"max-extrapolation": bad}))
