@@ -100,6 +100,7 @@ class RunSettings:
     max_num_examples: int = DEFAULT_MAX_NUM_EXAMPLES
     robust_aggregation: str = "none"
     clip_norm: float = 0.0
+    fednova_max_extrapolation: float = 1.5
     node_timeout: float = 120.0
     phase_timeout: float = 1800.0
     evaluate_robots: bool = True
@@ -115,6 +116,11 @@ class RunSettings:
     def robust(self) -> str | None:
         """The strategies' ``robust`` rule: None for ``robust-aggregation = "none"``."""
         return None if self.robust_aggregation == "none" else self.robust_aggregation
+
+    @property
+    def max_extrapolation(self) -> float | None:
+        """The strategies' ``max_extrapolation`` (FedNova's bounded step): None for 0, the paper's step."""
+        return self.fednova_max_extrapolation or None
 
     @property
     def aggregation(self) -> str:
@@ -279,6 +285,9 @@ def _check(s: RunSettings) -> None:
     if s.clip_norm and s.robust_aggregation != "clip":
         raise ConfigError("clip-norm", f"only applies with robust-aggregation = \"clip\", got "
                                        f"{s.robust_aggregation!r}")
+    if s.fednova_max_extrapolation != 0 and not 1.0 <= s.fednova_max_extrapolation < math.inf:
+        raise ConfigError("fednova-max-extrapolation", f"must be >= 1 (or 0: the FedNova paper's step), got "
+                                                       f"{s.fednova_max_extrapolation}")
     for key in ("node_timeout", "phase_timeout"):
         if getattr(s, key) <= 0:
             raise ConfigError(key.replace("_", "-"), f"must be > 0, got {getattr(s, key)}")

@@ -57,6 +57,8 @@ def message_types(grid: LocalGrid) -> set[str]:
         ({"image-size": 44}, "image-size", "must be a multiple of 8, got 44"),
         ({"model": "equivariant", "image-size": 20}, "image-size", "must be a multiple of 8, got 20"),
         ({"model": "resnet"}, "model", "'resnet' is not one of ggcnn-lite, ggcnn, grconvnet, equivariant"),
+        ({"fednova-max-extrapolation": 0.9}, "fednova-max-extrapolation", "must be >= 1 (or 0: the FedNova paper's"),
+        ({"fednova-max-extrapolation": -1.0}, "fednova-max-extrapolation", "must be >= 1"),
     ],
 )
 def test_invalid_values_name_their_key(changes: dict[str, Any], key: str, text: str):
@@ -207,3 +209,9 @@ def test_fednova_strategies_run_with_sgd():
     load_settings({"strategy": "fednova", "optimizer": "sgd", "momentum": 0.9}).check_trainable()
     load_settings({"strategy": "mtf-nova", "optimizer": "sgd"}).check_trainable()
     load_settings({"strategy": "mtf-avg", "optimizer": "adam"}).check_trainable()
+
+
+def test_the_fednova_bound_reaches_the_strategies_as_none_for_zero():
+    assert load_settings({}).max_extrapolation == 1.5
+    assert load_settings({"fednova-max-extrapolation": 0.0}).max_extrapolation is None
+    assert load_settings({"fednova-max-extrapolation": 2}).max_extrapolation == 2.0

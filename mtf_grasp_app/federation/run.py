@@ -255,6 +255,7 @@ def run_mtf(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport], fir
         limits=reply_limits(settings, run.test_set is not None),
         robust=settings.robust,
         clip_norm=settings.clip_norm or None,
+        max_extrapolation=settings.max_extrapolation,
     )
 
     def on_round_end(server_round: int, new_arrays: ArrayRecord, outcome, evaluation) -> None:
@@ -299,10 +300,11 @@ def run_vanilla(run: ServerRun, arrays: ArrayRecord, reports: list[RobotReport],
     if first_round == 1:
         run.recorder.data["initial"] = initial_evaluation(run, arrays)
     offset = first_round - 1  # Flower's strategies count rounds from 1
-    strategy_class = ScreenedFedNova if settings.strategy == "fednova" else ScreenedFedAvg
-    strategy = strategy_class(robot_keys=run.keys, min_updates=settings.min_updates, round_offset=offset,
-                              reported={r.node_id: r.num_examples for r in reports}, limits=limits,
-                              fraction_evaluate=0.0, min_available_nodes=1, min_train_nodes=1)
+    common = {"robot_keys": run.keys, "min_updates": settings.min_updates, "round_offset": offset,
+              "reported": {r.node_id: r.num_examples for r in reports}, "limits": limits, "fraction_evaluate": 0.0,
+              "min_available_nodes": 1, "min_train_nodes": 1}
+    strategy = (ScreenedFedNova(**common, max_extrapolation=settings.max_extrapolation)
+                if settings.strategy == "fednova" else ScreenedFedAvg(**common))
 
     def evaluate_fn(server_round: int, new_arrays: ArrayRecord) -> MetricRecord | None:
         if server_round == 0:
