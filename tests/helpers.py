@@ -21,6 +21,13 @@ def data_spec(dataset: str = "synthetic", data_dir: str | Path | None = None, ca
                                categories=str(categories or ""), **changes)
 
 
+def tiny_run_config(num_robots: int, **changes: object) -> dict[str, object]:
+    """A few-second in-process run: 32 px, one epoch per tier, β = 0.8, 2 rounds, no per-robot evaluation."""
+    return {"image-size": 32, "batch-size": 8, "num-top": 2, "partitioning": "quantity", "beta": 0.8,
+            "top-epochs": 1, "low-epochs": 1, "local-epochs": 1, "seed": 3, "min-robots": num_robots,
+            "node-timeout": 5.0, "phase-timeout": 60.0, "evaluate-robots": False, "num-server-rounds": 2, **changes}
+
+
 def sgd_for_fednova(strategy: object) -> dict[str, object]:
     """Run-config keys a test run of ``strategy`` needs: FedNova strategies train with SGD (they refuse Adam)."""
     return {"optimizer": "sgd", "lr": 0.1} if str(strategy).endswith("nova") else {}

@@ -21,16 +21,12 @@ from flwr.app import Context, Message, RecordDict
 from mtf_grasp_app.client_app import app as client_app
 from mtf_grasp_app.server_app import app as server_app
 from strategies import LocalGrid
-from tests.helpers import sgd_for_fednova
+from tests.helpers import sgd_for_fednova, tiny_run_config
 from tests.strategies.hostile_app import lied_reply
 
 NUM_ROBOTS = 5
 LOW_LIAR, TOP_LIAR = 4, 0
-CONFIG: dict[str, Any] = {
-    "image-size": 32, "batch-size": 8, "num-top": 2, "partitioning": "quantity", "beta": 0.8,
-    "top-epochs": 1, "low-epochs": 1, "local-epochs": 1, "seed": 3, "min-robots": NUM_ROBOTS - 1,
-    "node-timeout": 5.0, "phase-timeout": 60.0, "evaluate-robots": False, "num-server-rounds": 2,
-}
+CONFIG: dict[str, Any] = tiny_run_config(NUM_ROBOTS - 1)
 
 
 @pytest.fixture(autouse=True)

@@ -28,15 +28,11 @@ from mtf_grasp_app.server_app import app as server_app
 from mtf_grasp_app.settings import load_settings
 from strategies import LocalGrid, MTFGrasp
 from strategies.errors import NotEnoughUpdates
-from tests.helpers import sgd_for_fednova
+from tests.helpers import sgd_for_fednova, tiny_run_config
 from tests.strategies import toy_app
 
 N = 4
-BASE_CONFIG: dict[str, Any] = {
-    "image-size": 32, "batch-size": 8, "num-top": 2, "partitioning": "quantity", "beta": 0.8,
-    "top-epochs": 1, "low-epochs": 1, "local-epochs": 1, "seed": 3, "min-robots": N,
-    "node-timeout": 5.0, "phase-timeout": 60.0, "evaluate-robots": False, "num-server-rounds": 2,
-}
+BASE_CONFIG: dict[str, Any] = tiny_run_config(N)
 
 
 @pytest.fixture(autouse=True)
