@@ -285,7 +285,7 @@ def _check(s: RunSettings) -> None:
     if s.clip_norm and s.robust_aggregation != "clip":
         raise ConfigError("clip-norm", f"only applies with robust-aggregation = \"clip\", got "
                                        f"{s.robust_aggregation!r}")
-    if s.fednova_max_extrapolation != 0 and not 1.0 <= s.fednova_max_extrapolation < math.inf:
+    if not (s.fednova_max_extrapolation == 0 or s.fednova_max_extrapolation >= 1):  # finite: _coerce checked
         raise ConfigError("fednova-max-extrapolation", f"must be >= 1 (or 0: the FedNova paper's step), got "
                                                        f"{s.fednova_max_extrapolation}")
     for key in ("node_timeout", "phase_timeout"):

@@ -101,6 +101,11 @@ def _proportions(weights: Sequence[float]) -> list[float]:
     return [float(w) / total for w in weights]
 
 
+def _inverse_steps(proportions: Sequence[float], normalisers: Sequence[float]) -> float:
+    """``sum_i p_i / a_i`` over the clients that took a step (``a_i > 0``)."""
+    return float(sum(p / a for p, a in zip(proportions, normalisers, strict=True) if a > 0))
+
+
 def effective_steps(weights: Sequence[float], normalisers: Sequence[float],
                     max_extrapolation: float | None = None) -> float:
     """``tau_eff = sum_i p_i a_i`` with ``p_i = w_i / sum w``: the steps an aggregate stands for.
@@ -114,7 +119,7 @@ def effective_steps(weights: Sequence[float], normalisers: Sequence[float],
     if max_extrapolation is None:
         return tau_eff
     check_max_extrapolation(max_extrapolation)
-    inverse = float(sum(p / a for p, a in zip(proportions, normalisers, strict=True) if a > 0))
+    inverse = _inverse_steps(proportions, normalisers)
     return tau_eff if inverse == 0 else min(tau_eff, max_extrapolation / inverse)
 
 
@@ -138,9 +143,7 @@ def fednova_extrapolation(weights: Sequence[float], normalisers: Sequence[float]
     but keeps its share ``p_i`` in ``tau_eff``, as in :func:`fednova_aggregate`. Under strong
     quantity skew at fixed epochs ``S`` is 2-4 (docs/experiments.md, "Why vanilla FedNova collapsed").
     """
-    proportions = _proportions(weights)
-    return effective_steps(weights, normalisers) * float(
-        sum(p / a for p, a in zip(proportions, normalisers, strict=True) if a > 0))
+    return effective_steps(weights, normalisers) * _inverse_steps(_proportions(weights), normalisers)
 
 
 def weighted_average(records: Sequence[ArrayRecord], weights: Sequence[float]) -> ArrayRecord:
