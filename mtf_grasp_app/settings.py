@@ -83,6 +83,7 @@ class RunSettings:
     beta: float = 0.5
     alpha: float = 0.5
     model: str = "ggcnn-lite"
+    standardise_input: bool = False
     image_size: int = 96
     crop_size: int = 224
     batch_size: int = 8

@@ -197,7 +197,7 @@ def train_central(settings: RunSettings, schedule: CentralSchedule | None = None
     train_set = GraspDataset(data.train, augment=settings.augment, zoom=schedule.zoom, seed=settings.seed)
     test_set = GraspDataset(data.test, augment=False)
     torch.manual_seed(settings.seed)
-    net = build_model(settings.model)
+    net = build_model(settings.model, standardise_input=settings.standardise_input)
     untrained, baselines = _baselines(net, data, test_set, schedule.eval_batch_size)
     log(logging.INFO, "train-central %s on %s: %d train / %d test images; baselines: untrained %.1f%%, fixed grasp "
         "%.1f%%", settings.model, settings.dataset, len(data.train), len(data.test), 100 * untrained.accuracy,
@@ -220,6 +220,7 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
     checkpoint = save_model(
         folder / MODEL_FILE, settings.model, net.state_dict(), settings.image_size,
         data.train.crop_size,  # None: whole images (Jacquard)
+        standardise_input=settings.standardise_input,
         dataset=settings.dataset, epochs=schedule.epochs, test_accuracy=float(result.final_accuracy),
     )
     history_path = folder / "history.json"
@@ -230,7 +231,7 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
 
 #: Run-config keys the command offers as flags (the rest via --run-config).
 _SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
-                  "optimizer", "momentum", "seed", "split", "test-fraction", "augment")
+                  "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction", "augment")
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

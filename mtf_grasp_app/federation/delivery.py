@@ -181,6 +181,7 @@ def receive_final_model(message: Message, settings: RunSettings, node_config: Ma
     path = delivered_model_path(settings, node_config, node_id, run_name)
     state_dict = message.content[ARRAYS_KEY].to_torch_state_dict()
     save_model(path, settings.model, state_dict, settings.image_size, _input_crop_size(settings, node_config),
+               standardise_input=settings.standardise_input,
                dataset=settings.dataset, strategy=settings.strategy, rounds=settings.num_server_rounds,
                seed=settings.seed, run=run_name, robot=_robot_key(node_config, node_id))
     load_model(path)  # what `mtf-grasp predict --checkpoint` does first: it must rebuild the network

@@ -161,7 +161,8 @@ class RunRecorder:
         settings = self.settings
         return save_model(
             self.run_dir / MODEL_FILE, settings.model, arrays.to_torch_state_dict(), settings.image_size,
-            settings.data.input_crop_size, dataset=settings.dataset, strategy=settings.strategy,
+            settings.data.input_crop_size, standardise_input=settings.standardise_input,
+            dataset=settings.dataset, strategy=settings.strategy,
             rounds=settings.num_server_rounds, seed=settings.seed,
         )
 

@@ -188,13 +188,13 @@ def _fleet_shares(spec: DataSpec, partition_spec: PartitionSpec, num_robots: int
 def new_model(settings: RunSettings, seed: int | None = None) -> torch.nn.Module:
     """A freshly initialised model of the configured kind (seeded)."""
     torch.manual_seed(settings.seed if seed is None else seed)
-    return build_model(settings.model)
+    return build_model(settings.model, standardise_input=settings.standardise_input)
 
 
 def model_from_arrays(settings: RunSettings, arrays: ArrayRecord,
                       device: torch.device | None = None) -> torch.nn.Module:
     """Build the configured model, load ``arrays`` into it (strictly), move it to ``device``."""
-    model = build_model(settings.model)
+    model = build_model(settings.model, standardise_input=settings.standardise_input)
     model.load_state_dict(arrays.to_torch_state_dict(), strict=True)
     return model if device is None else model.to(device)
 

@@ -9,6 +9,9 @@ Every ``model.pt`` — from ``mtf-grasp train-central`` and from a federated run
 * ``crop_size``: the side in original pixels of the square the inputs were cut from, or None when
   the whole image was resized instead (Jacquard). It is the crop the model's *inputs were made
   with*, not the configured value a reader ignored: ``predict`` must cut the same crop;
+* ``standardise_input``: whether the network standardises its input channels per image
+  (:class:`mtf_grasp_app.grasp.models.common.StandardisedInput`); a file without it predates the
+  option and means False;
 * ``state_dict``: the weights, CPU tensors;
 * any further metadata (``dataset``, ``epochs``, ``strategy``, ...): str, int, float, bool or None.
 
@@ -51,6 +54,7 @@ MODEL_FORMAT = 1
 MODEL_FILE = "model.pt"
 
 _REQUIRED = ("format", "model", "image_size", "crop_size", "state_dict")
+_STANDARDISE_INPUT = "standardise_input"
 _METADATA_TYPES = (str, int, float, bool, type(None))
 # What torch.load raises, besides UnpicklingError, for an empty, truncated or non-torch file
 # (EOFError for an empty one, RuntimeError for a broken zip archive, KeyError for other bytes).
@@ -145,6 +149,7 @@ def save_model(
     state_dict: Mapping[str, torch.Tensor],
     image_size: int,
     crop_size: int | None,
+    standardise_input: bool = False,
     **metadata: str | int | float | bool | None,
 ) -> Path:
     """Write a ``model.pt`` that :func:`load_model` (and ``mtf-grasp predict``) can rebuild.
@@ -161,6 +166,8 @@ def save_model(
         Model input side, pixels.
     crop_size : int or None
         Side of the crop the inputs were cut from, original pixels; None = whole images.
+    standardise_input : bool
+        Whether the network was built with ``standardise_input`` (it must be rebuilt the same way).
     **metadata
         Further fields (``dataset``, ``epochs``, ...), each a str, int, float, bool or None.
 
@@ -179,7 +186,7 @@ def save_model(
         raise ValueError(f"image_size must be positive, got {image_size}")
     if crop_size is not None and int(crop_size) <= 0:
         raise ValueError(f"crop_size must be positive or None, got {crop_size}")
-    clashes = sorted(set(metadata) & set(_REQUIRED))
+    clashes = sorted(set(metadata) & {*_REQUIRED, _STANDARDISE_INPUT})
     if clashes:
         raise ValueError(f"metadata may not set {', '.join(clashes)}")
     odd = {k: type(v).__name__ for k, v in metadata.items() if not isinstance(v, _METADATA_TYPES)}
@@ -190,6 +197,7 @@ def save_model(
         "model": str(model_name),
         "image_size": int(image_size),
         "crop_size": None if crop_size is None else int(crop_size),
+        _STANDARDISE_INPUT: bool(standardise_input),
         "state_dict": {key: tensor.detach().cpu() for key, tensor in state_dict.items()},
         **metadata,
     }
@@ -226,7 +234,7 @@ def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     -------
     tuple of nn.Module and dict
         The model on the CPU and the file's other fields (``format``, ``model``, ``image_size``,
-        ``crop_size`` and any metadata).
+        ``crop_size``, ``standardise_input`` when the file has it, and any metadata).
 
     Raises
     ------
@@ -242,8 +250,11 @@ def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     if path.is_dir():
         path = path / MODEL_FILE
     payload = _read_model_payload(path)
+    standardise_input = payload.get(_STANDARDISE_INPUT, False)
+    if not isinstance(standardise_input, bool):
+        raise ValueError(f"{path}: {_STANDARDISE_INPUT} must be true or false, got {standardise_input!r}")
     try:
-        model = build_model(str(payload["model"]))
+        model = build_model(str(payload["model"]), standardise_input=standardise_input)
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from error
     try:

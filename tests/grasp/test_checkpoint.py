@@ -19,6 +19,7 @@ from mtf_grasp_app.grasp.checkpoint import (
     save_torch_file,
 )
 from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.grasp.models.common import StandardisedInput
 
 
 class _WritesAMarker:
@@ -37,12 +38,41 @@ def _ggcnn_file(path: Path, **metadata) -> tuple[Path, dict[str, torch.Tensor]]:
     return save_model(path, "ggcnn", state, 96, 224, **metadata), state
 
 
+def test_a_model_that_standardises_its_input_is_rebuilt_standardising(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    net = build_model("ggcnn", standardise_input=True)
+    path = save_model(tmp_path / "model.pt", "ggcnn", net.state_dict(), 32, None, standardise_input=True)
+    model, meta = load_model(path)
+    assert isinstance(model, StandardisedInput) and meta["standardise_input"] is True
+    x = torch.randn(2, 4, 32, 32) * 0.02
+    net.eval()
+    assert torch.equal(model(x), net(x))
+
+
+def test_a_model_file_from_before_standardise_input_loads_as_not_standardising(tmp_path: Path) -> None:
+    path, _ = _ggcnn_file(tmp_path / "model.pt")
+    payload = torch.load(path, weights_only=True)
+    del payload["standardise_input"]
+    torch.save(payload, path)
+    model, meta = load_model(path)
+    assert not isinstance(model, StandardisedInput) and "standardise_input" not in meta
+
+
+def test_a_model_file_with_a_non_boolean_standardise_input_is_refused_naming_it(tmp_path: Path) -> None:
+    path, _ = _ggcnn_file(tmp_path / "model.pt")
+    payload = torch.load(path, weights_only=True)
+    payload["standardise_input"] = "yes"
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=r"model\.pt: standardise_input must be true or false"):
+        load_model(path)
+
+
 def test_a_saved_model_loads_back_with_its_weights_and_metadata(tmp_path: Path) -> None:
     path, state = _ggcnn_file(tmp_path / "run" / "model.pt", dataset="cornell", epochs=3, test_accuracy=0.5)
     model, meta = load_model(path)
     assert not model.training
     assert meta == {"format": MODEL_FORMAT, "model": "ggcnn", "image_size": 96, "crop_size": 224,
-                    "dataset": "cornell", "epochs": 3, "test_accuracy": 0.5}
+                    "standardise_input": False, "dataset": "cornell", "epochs": 3, "test_accuracy": 0.5}
     loaded = model.state_dict()
     assert list(loaded) == list(state)
     assert all(torch.equal(loaded[key], state[key]) for key in state)

@@ -139,3 +139,67 @@ def test_every_layer_gets_a_gradient_sgd_can_use(name: str) -> None:
     largest = max(norms.values())
     smallest_name = min(norms, key=norms.get)
     assert norms[smallest_name] > 1e-2 * largest, f"{smallest_name}: {norms[smallest_name]:.2e} vs {largest:.2e}"
+
+
+def test_standardise_channels_gives_each_image_channel_mean_0_and_std_1() -> None:
+    from mtf_grasp_app.grasp.models.common import STANDARDISE_EPS, standardise_channels
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 4, 8, 8, generator=g, dtype=torch.float64) * torch.tensor([0.016, 0.13, 1.0, 5.0],
+                                                                              dtype=torch.float64).view(1, 4, 1, 1)
+    out = standardise_channels(x, eps=0.0)
+    assert torch.allclose(out.mean(dim=(2, 3)), torch.zeros(3, 4, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(out.std(dim=(2, 3), unbiased=False), torch.ones(3, 4, dtype=torch.float64))
+    # by hand for one pixel: (x - mean) / sqrt(biased variance + eps)
+    channel = x[1, 2]
+    expected = (channel[3, 5] - channel.mean()) / torch.sqrt(((channel - channel.mean()) ** 2).mean() + STANDARDISE_EPS)
+    assert torch.isclose(standardise_channels(x)[1, 2, 3, 5], expected)
+    # a blank channel stays finite: zero
+    flat = standardise_channels(torch.full((1, 4, 8, 8), 0.25))
+    assert torch.equal(flat, torch.zeros_like(flat))
+
+
+@pytest.mark.parametrize("name", LOCAL_MODELS)
+def test_standardise_input_wraps_the_same_network_without_new_weights(name: str) -> None:
+    from mtf_grasp_app.grasp.models.common import StandardisedInput, standardise_channels
+
+    torch.manual_seed(5)
+    plain = build_model(name)
+    torch.manual_seed(5)
+    wrapped = build_model(name, standardise_input=True)
+    assert isinstance(wrapped, StandardisedInput)
+    assert list(wrapped.state_dict()) == [f"network.{key}" for key in plain.state_dict()]
+    assert all(torch.equal(wrapped.state_dict()[f"network.{k}"], v) for k, v in plain.state_dict().items())
+    x = torch.randn(2, 4, 32, 32) * 0.016
+    with torch.no_grad():
+        assert torch.equal(wrapped.eval()(x), plain.eval()(standardise_channels(x)))
+
+
+@pytest.mark.parametrize("name", ["ggcnn-lite", "ggcnn"])
+def test_at_the_datas_input_scale_only_the_standardised_net_gives_the_depth_weights_a_usable_gradient(
+        name: str) -> None:
+    """Why SGD sat on its "predict nothing" plateau: the inputs' scale, not the init.
+
+    The preprocessed inputs keep the field's units (depth in metres minus its mean: std ≈ 0.016 on
+    the synthetic set; RGB / 255 minus its mean: ≈ 0.13); He init assumes unit variance. The first
+    layer's depth weights then get ~3 % of the heads' gradient (and move the output ~0.016 x as
+    much), which the unit-scale test above cannot see. Standardising the input restores it.
+    """
+    from mtf_grasp_app.grasp.training import grasp_loss
+
+    def depth_to_heads_ratio(standardise_input: bool, seed: int) -> float:
+        torch.manual_seed(seed)
+        model = build_model(name, standardise_input=standardise_input)
+        scale = torch.tensor([0.016, 0.13, 0.13, 0.13]).view(1, 4, 1, 1)
+        x = torch.randn(8, 4, 32, 32, generator=torch.Generator().manual_seed(seed)) * scale
+        target = torch.zeros(8, 4, 32, 32)
+        target[:, 0, 12:20, 12:20] = 1.0
+        target[:, 3, 12:20, 12:20] = 0.3
+        grasp_loss(model(x), target).backward()
+        weights = [(n, p) for n, p in model.named_parameters() if n.endswith("weight")]
+        heads = max(p.grad.norm().item() for n, p in weights if ".heads." in f".{n}")
+        return weights[0][1].grad[:, 0].norm().item() / heads
+
+    for seed in range(3):
+        assert depth_to_heads_ratio(False, seed) < 0.1
+        assert depth_to_heads_ratio(True, seed) > 0.2

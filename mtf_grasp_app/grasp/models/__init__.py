@@ -38,13 +38,16 @@ MODEL_REGISTRY: dict[str, str] = {
 MODEL_NAMES: tuple[str, ...] = tuple(MODEL_REGISTRY)
 
 
-def build_model(name: str, **kwargs: object) -> nn.Module:
+def build_model(name: str, standardise_input: bool = False, **kwargs: object) -> nn.Module:
     """Build a grasp network by name, importing its module on first use.
 
     Parameters
     ----------
     name : str
         One of :data:`MODEL_NAMES`.
+    standardise_input : bool
+        Wrap the network in :class:`~mtf_grasp_app.grasp.models.common.StandardisedInput`, which
+        standardises each input channel per image (run config ``standardise-input``).
     **kwargs
         Passed to the model's constructor (e.g. ``in_channels``, ``channels``).
 
@@ -71,7 +74,12 @@ def build_model(name: str, **kwargs: object) -> nn.Module:
             raise  # the network's module exists but one of its own imports is missing
         path = module_name.replace(".", "/") + ".py"
         raise ValueError(f"model {name!r} needs {path} ({attribute}), which is missing") from error
-    return getattr(module, attribute)(**kwargs)
+    network = getattr(module, attribute)(**kwargs)
+    if not standardise_input:
+        return network
+    from mtf_grasp_app.grasp.models.common import StandardisedInput
+
+    return StandardisedInput(network)
 
 
 def count_parameters(model: nn.Module, trainable_only: bool = True) -> int:

@@ -1,11 +1,15 @@
-"""Pieces every grasp network shares: the four output heads and the input check."""
+"""Pieces every grasp network shares: the four output heads, the input check and input standardisation."""
 
 from __future__ import annotations
 
 import torch
 from torch import nn
 
-__all__ = ["GraspHeads", "check_input"]
+__all__ = ["GraspHeads", "StandardisedInput", "check_input", "standardise_channels"]
+
+#: Variance floor of :func:`standardise_channels`: a channel flatter than 1e-3 (1 mm of depth, 0.1 %
+#: of RGB range) is divided by 1e-3, so a blank image stays finite and near zero.
+STANDARDISE_EPS = 1e-6
 
 
 class GraspHeads(nn.Module):
@@ -40,3 +44,39 @@ def check_input(x: torch.Tensor, in_channels: int, multiple: int) -> None:
         raise ValueError(f"expected input (B, {in_channels}, S, S), got {tuple(x.shape)}")
     if x.shape[2] % multiple or x.shape[3] % multiple:
         raise ValueError(f"input height and width must be divisible by {multiple}, got {tuple(x.shape[2:])}")
+
+
+def standardise_channels(x: torch.Tensor, eps: float = STANDARDISE_EPS) -> torch.Tensor:
+    """Each channel of each image shifted to mean 0 and scaled to standard deviation 1.
+
+    ``(x - mean) / sqrt(var + eps)`` over the ``H × W`` pixels of every ``(image, channel)`` of
+    ``x`` ``(B, C, H, W)`` (the biased variance, as instance normalisation without parameters).
+    """
+    mean = x.mean(dim=(2, 3), keepdim=True)
+    var = x.var(dim=(2, 3), keepdim=True, unbiased=False)
+    return (x - mean) / torch.sqrt(var + eps)
+
+
+class StandardisedInput(nn.Module):
+    """A grasp network that standardises each input channel per image before it runs.
+
+    Why: the inputs keep the field's scale (depth in metres minus its mean, standard deviation ≈ 0.016
+    on the synthetic set; RGB / 255 minus its mean, ≈ 0.13), while He initialisation assumes unit
+    variance. Plain or momentum SGD then moves the first layer's depth weights ~(0.016)² as fast as
+    unit-scale inputs would and starts on a long "predict nothing" plateau (docs/experiments.md,
+    "SGD's plateau"); Adam's per-weight steps hide it. Standardising has no parameters, so the
+    weights (and their ``state_dict`` keys, under ``network.``) are the wrapped network's.
+
+    Parameters
+    ----------
+    network : nn.Module
+        The grasp network that reads the standardised input.
+    """
+
+    def __init__(self, network: nn.Module) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The wrapped network's raw maps of the standardised ``x`` ``(B, C, H, W)``."""
+        return self.network(standardise_channels(x))
