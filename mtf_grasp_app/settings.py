@@ -101,7 +101,7 @@ class RunSettings:
     max_num_examples: int = DEFAULT_MAX_NUM_EXAMPLES
     robust_aggregation: str = "none"
     clip_norm: float = 0.0
-    fednova_max_extrapolation: float = 1.5
+    fednova_max_extrapolation: float = 1.0
     node_timeout: float = 120.0
     phase_timeout: float = 1800.0
     evaluate_robots: bool = True

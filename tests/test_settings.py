@@ -212,6 +212,6 @@ def test_fednova_strategies_run_with_sgd():
 
 
 def test_the_fednova_bound_reaches_the_strategies_as_none_for_zero():
-    assert load_settings({}).max_extrapolation == 1.5
+    assert load_settings({}).max_extrapolation == 1.0
     assert load_settings({"fednova-max-extrapolation": 0.0}).max_extrapolation is None
     assert load_settings({"fednova-max-extrapolation": 2}).max_extrapolation == 2.0
