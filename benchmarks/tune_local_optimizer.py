@@ -11,28 +11,63 @@ scored on the held-out test set after every round. Per FedNova round it also pri
 sum is 1): when local training saturates -- every robot reaches about the same point whatever its
 step count -- the aggregate lands at ``x + S (x* - x)``, overshooting by ``S - 1`` (docs/experiments.md,
 "Why vanilla FedNova collapsed").
+
+Two alternatives that were measured and not adopted (docs/experiments.md, "FedNova's remaining gap"):
+``fednova-match`` takes FedNova's direction ``sum_i p_i (x_i - x) / a_i`` with the length of FedAvg's
+step ``||sum_i p_i (x_i - x)||`` (its S is printed; it is not in the library), and
+``--round-lr-schedule cosine`` trains round ``t`` of ``R`` at ``lr (1 + cos(pi (t - 1) / R)) / 2``
+for every strategy (the app keeps one lr for all rounds).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import time
 
-from flwr.app import ArrayRecord
+import numpy as np
+from flwr.app import Array, ArrayRecord
 
 from mtf_grasp_app.commands.options import read_run_config_args
+from mtf_grasp_app.commands.train_central import LR_SCHEDULES, epoch_learning_rate
 from mtf_grasp_app.federation.robot import Phase, evaluate_arrays, load_robot_data, new_model, train_robot
 from mtf_grasp_app.grasp.threads import configure_threads
 from mtf_grasp_app.settings import load_settings
 from strategies.aggregation import fednova_aggregate, fednova_extrapolation, weighted_average
 
 
-def run_vanilla(config: dict, strategy: str, num_robots: int) -> list[tuple[float, float, float]]:
+def fedavg_length_fednova(reference: ArrayRecord, records: list[ArrayRecord], weights: list[float],
+                          normalisers: list[float]) -> tuple[ArrayRecord, float]:
+    """FedNova's direction scaled to FedAvg's step length; returns the model and its S."""
+    total = float(sum(weights))
+    proportions = [w / total for w in weights]
+    base = {key: array.numpy().astype(np.float64) for key, array in reference.items()}
+    floats = [key for key, array in reference.items() if np.issubdtype(np.dtype(array.dtype), np.floating)]
+    fedavg_step = {key: np.zeros_like(base[key]) for key in floats}
+    direction = {key: np.zeros_like(base[key]) for key in floats}
+    for record, p, a in zip(records, proportions, normalisers, strict=True):
+        for key in floats:
+            delta = record[key].numpy().astype(np.float64) - base[key]
+            fedavg_step[key] += p * delta
+            direction[key] += (p / a) * delta
+    length = np.sqrt(sum(float(np.sum(v ** 2)) for v in fedavg_step.values()))
+    tau = length / max(np.sqrt(sum(float(np.sum(v ** 2)) for v in direction.values())), 1e-30)
+    # FedAvg's weighted mean for the rest (BatchNorm counters), FedNova's scaled direction for the weights
+    new = weighted_average(records, weights)
+    arrays = {key: (base[key] + tau * direction[key]).astype(reference[key].numpy().dtype)
+              if key in floats else new[key].numpy() for key in base}
+    return ArrayRecord({key: Array(value) for key, value in arrays.items()}), tau * sum(
+        p / a for p, a in zip(proportions, normalisers, strict=True))
+
+
+def run_vanilla(config: dict, strategy: str, num_robots: int,
+                round_lr_schedule: str = "constant") -> list[tuple[float, float, float]]:
     """(accuracy, loss, S) after every round of vanilla ``strategy``.
 
-    ``strategy`` is "fedavg", "fednova" (the paper's step) or "fednova-capK" (the step bounded so
-    that S is at most K: ``fednova-max-extrapolation = K``; K = 1 never extrapolates).
+    ``strategy`` is "fedavg", "fednova" (the paper's step), "fednova-capK" (the step bounded so
+    that S is at most K: ``fednova-max-extrapolation = K``; K = 1 never extrapolates) or
+    "fednova-match" (:func:`fedavg_length_fednova`).
     """
     settings = load_settings({**config, "strategy": strategy.split("-")[0], "min-robots": num_robots})
     robots = [load_robot_data(settings, {"partition-id": i, "num-partitions": num_robots})
@@ -40,10 +75,15 @@ def run_vanilla(config: dict, strategy: str, num_robots: int) -> list[tuple[floa
     arrays = ArrayRecord(new_model(settings).state_dict())
     history = []
     for server_round in range(1, settings.num_server_rounds + 1):
-        updates = [train_robot(settings, robot, arrays, settings.local_epochs, server_round, Phase.LOCAL)
+        lr = epoch_learning_rate(settings.lr, round_lr_schedule, server_round, settings.num_server_rounds)
+        round_settings = dataclasses.replace(settings, lr=lr)
+        updates = [train_robot(round_settings, robot, arrays, settings.local_epochs, server_round, Phase.LOCAL)
                    for robot in robots]
         weights = [robot.num_examples for robot in robots]
-        if strategy.startswith("fednova"):
+        if strategy == "fednova-match":
+            arrays, spread = fedavg_length_fednova(arrays, [u.arrays for u in updates], weights,
+                                                   [u.normaliser for u in updates])
+        elif strategy.startswith("fednova"):
             # "fednova-capK": FedNova's step bounded so that its weights sum to at most K
             # (max_extrapolation, the run config's fednova-max-extrapolation); "fednova": the paper's
             bound = float(strategy.removeprefix("fednova-cap")) if strategy.startswith("fednova-cap") else None
@@ -68,6 +108,8 @@ def main() -> None:
     parser.add_argument("--momentum", type=float, nargs="+", default=[0.9])
     parser.add_argument("--lr", type=float, nargs="+", default=[0.01])
     parser.add_argument("--strategies", nargs="+", default=["fedavg", "fednova"])
+    parser.add_argument("--round-lr-schedule", choices=LR_SCHEDULES, default="constant",
+                        help="the local lr over the global rounds (the app: constant)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     configure_threads(args.threads)
@@ -78,7 +120,7 @@ def main() -> None:
                   "optimizer": args.optimizer, "momentum": momentum, "lr": lr}
         for strategy in args.strategies:
             started = time.perf_counter()
-            history = run_vanilla(config, strategy, args.num_robots)
+            history = run_vanilla(config, strategy, args.num_robots, args.round_lr_schedule)
             accs = " ".join(f"{a * 100:.0f}" for a, _, _ in history)
             print(f"{strategy:8s} {beta:5.2f} {seed:4d} {args.optimizer:9s} {momentum:8.2f} {lr:6.3g} | "
                   f"{history[-1][0] * 100:8.1f}  {max(a for a, _, _ in history) * 100:8.1f}  "

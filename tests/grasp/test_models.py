@@ -9,7 +9,7 @@ import torch
 
 from mtf_grasp_app.grasp.models import MODEL_NAMES, MODEL_REGISTRY, build_model, count_parameters
 
-LOCAL_MODELS = ("ggcnn-lite", "ggcnn", "grconvnet")
+LOCAL_MODELS = ("ggcnn-lite", "ggcnn", "grconvnet", "grconvnet-lite")
 
 
 def test_registry_names() -> None:
@@ -34,11 +34,13 @@ def test_ggcnn_also_maps_non_square_inputs_divisible_by_8() -> None:
         assert build_model("ggcnn")(torch.zeros(1, 4, 40, 64)).shape == (1, 4, 40, 64)
 
 
-@pytest.mark.parametrize(("name", "expected"), [("ggcnn", 69_812), ("grconvnet", 1_900_580)])
+@pytest.mark.parametrize(("name", "expected"), [("ggcnn", 69_812), ("grconvnet", 1_900_580),
+                                                 ("grconvnet-lite", 121_676)])
 def test_parameter_counts(name: str, expected: int) -> None:
     count = count_parameters(build_model(name))
     assert count == expected
-    low, high = {"ggcnn": (55_000, 80_000), "grconvnet": (1_800_000, 2_000_000)}[name]
+    low, high = {"ggcnn": (55_000, 80_000), "grconvnet": (1_800_000, 2_000_000),
+                 "grconvnet-lite": (100_000, 150_000)}[name]
     assert low <= count <= high
 
 
@@ -82,7 +84,7 @@ def test_keyword_arguments_reach_the_constructor() -> None:
 
 
 def test_bad_names_and_inputs_are_rejected() -> None:
-    with pytest.raises(ValueError, match="valid names: ggcnn-lite, ggcnn, grconvnet, equivariant"):
+    with pytest.raises(ValueError, match="valid names: ggcnn-lite, ggcnn, grconvnet, grconvnet-lite, equivariant"):
         build_model("resnet")
     with pytest.raises(ValueError, match="divisible by 8"):
         build_model("ggcnn")(torch.zeros(1, 4, 60, 60))
@@ -203,3 +205,28 @@ def test_at_the_datas_input_scale_only_the_standardised_net_gives_the_depth_weig
     for seed in range(3):
         assert depth_to_heads_ratio(False, seed) < 0.1
         assert depth_to_heads_ratio(True, seed) > 0.2
+
+
+def test_grconvnet_lite_is_grconvnet_at_a_quarter_of_the_width() -> None:
+    lite = build_model("grconvnet-lite")
+    quarter = build_model("grconvnet", channels=8)
+    assert {k: v.shape for k, v in lite.state_dict().items()} == {k: v.shape for k, v in quarter.state_dict().items()}
+    first = lite.down[0][0]
+    assert (first.in_channels, first.out_channels, first.kernel_size) == (4, 8, (9, 9))  # published: 4 -> 32
+
+
+def _receptive_field(name: str, size: int = 96) -> tuple[int, int]:
+    """Rows and columns of the input the centre pixel's quality depends on."""
+    torch.manual_seed(0)
+    model = build_model(name).eval()
+    x = torch.randn(1, 4, size, size, requires_grad=True)
+    model(x)[0, 0, size // 2, size // 2].backward()
+    support = x.grad.abs().sum(dim=(0, 1)) > 0
+    rows, cols = support.any(dim=1).nonzero(), support.any(dim=0).nonzero()
+    return int(rows.max() - rows.min() + 1), int(cols.max() - cols.min() + 1)
+
+
+def test_receptive_fields_at_96_px() -> None:
+    # docs/models.md: grconvnet-lite sees the whole input, ggcnn-lite a 37 px window of it
+    assert _receptive_field("grconvnet-lite") == (96, 96)
+    assert _receptive_field("ggcnn-lite") == (37, 37)

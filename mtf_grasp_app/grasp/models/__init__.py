@@ -9,6 +9,7 @@ One network per module, each written from its published description (see docs/mo
   :mod:`~mtf_grasp_app.grasp.models.ggcnn`;
 * ``"ggcnn"``: GG-CNN class (69,812 parameters), :mod:`~mtf_grasp_app.grasp.models.ggcnn`;
 * ``"grconvnet"``: GR-ConvNet class (~1.9 M parameters), :mod:`~mtf_grasp_app.grasp.models.grconvnet`;
+* ``"grconvnet-lite"``: ``"grconvnet"`` at a quarter of the width (121,676 parameters), the same module;
 * ``"equivariant"``: the paper's D4-equivariant net, :mod:`~mtf_grasp_app.grasp.models.equivariant`.
 
 Importing this package loads neither torch nor any network, so the run settings can list
@@ -31,6 +32,7 @@ MODEL_REGISTRY: dict[str, str] = {
     "ggcnn-lite": "mtf_grasp_app.grasp.models.ggcnn:ggcnn_lite",
     "ggcnn": "mtf_grasp_app.grasp.models.ggcnn:GGCNN",
     "grconvnet": "mtf_grasp_app.grasp.models.grconvnet:GRConvNet",
+    "grconvnet-lite": "mtf_grasp_app.grasp.models.grconvnet:grconvnet_lite",
     "equivariant": "mtf_grasp_app.grasp.models.equivariant:EquivariantGraspNet",
 }
 

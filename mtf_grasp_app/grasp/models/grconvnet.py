@@ -1,4 +1,9 @@
-"""GR-ConvNet-class generative residual grasp network (``"grconvnet"``, ~1.9 M parameters).
+"""GR-ConvNet-class generative residual grasp networks.
+
+* ``"grconvnet"``: the published width, base 32 channels (~1.9 M parameters);
+* ``"grconvnet-lite"``: the same layers at a quarter of the width, base 8 channels (121,676
+  parameters), about 4x ggcnn-lite's cost per image and the most accurate network this CPU trains
+  in ten minutes (docs/pipeline.md, "Every model at the budget").
 
 Written from the published description (see docs/models.md), not from the reference code.
 """
@@ -10,7 +15,10 @@ from torch import nn
 
 from mtf_grasp_app.grasp.models.common import GraspHeads, check_input
 
-__all__ = ["GRConvNet", "ResidualBlock"]
+__all__ = ["GRCONVNET_LITE_CHANNELS", "GRConvNet", "ResidualBlock", "grconvnet_lite"]
+
+#: Base width of ``"grconvnet-lite"`` (the published network: 32).
+GRCONVNET_LITE_CHANNELS = 8
 
 
 class ResidualBlock(nn.Module):
@@ -77,3 +85,8 @@ class GRConvNet(nn.Module):
         """Raw maps ``(B, 4, H, W)`` of an input ``(B, in_channels, H, W)``, ``H``, ``W`` divisible by 4."""
         check_input(x, self.in_channels, 4)
         return self.heads(self.dropout(self.up(self.residual(self.down(x)))))
+
+
+def grconvnet_lite(in_channels: int = 4, dropout: float = 0.0) -> GRConvNet:
+    """``"grconvnet-lite"``: a :class:`GRConvNet` with base width :data:`GRCONVNET_LITE_CHANNELS`."""
+    return GRConvNet(in_channels=in_channels, channels=GRCONVNET_LITE_CHANNELS, dropout=dropout)
