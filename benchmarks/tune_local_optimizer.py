@@ -39,7 +39,12 @@ from strategies.aggregation import fednova_aggregate, fednova_extrapolation, wei
 
 def fedavg_length_fednova(reference: ArrayRecord, records: list[ArrayRecord], weights: list[float],
                           normalisers: list[float]) -> tuple[ArrayRecord, float]:
-    """FedNova's direction scaled to FedAvg's step length; returns the model and its S."""
+    """FedNova's direction scaled to FedAvg's step length; returns the model and its S.
+
+    Summed here in float64 rather than stretched from ``fednova_aggregate(..., 1.0)``: that model is
+    rounded to float32 first, and on these unstable runs the rounding alone moves the final accuracy
+    by up to 19 points (measured in session 7's review), so docs/experiments.md's figures need this sum.
+    """
     total = float(sum(weights))
     proportions = [w / total for w in weights]
     base = {key: array.numpy().astype(np.float64) for key, array in reference.items()}
