@@ -10,8 +10,9 @@ model-input pixels).
 Which images (``--split``):
 
 * ``held-out`` (default): the test split that training held out — the run config's ``split``,
-  ``test-fraction`` and ``seed`` (``--run-config`` as for training; the seed defaults to the one
-  the model file records, a federated run's, else the settings' default);
+  ``test-fraction`` and ``seed`` (``--run-config`` as for training; each defaults to the one the
+  model file records — train-central's and a federated run's record all three — else the settings'
+  default);
 * ``all``: every image, for data the model never saw (e.g. real images for a synthetic-trained model).
 
 ``--max-images`` keeps the first N of them, in the dataset's order.
@@ -75,6 +76,9 @@ _OVERLAY_GLOB = "worst-*.png"
 _PRINTED_CATEGORIES = 10
 #: Run-config keys the command offers as flags (the held-out protocol and the rest via --run-config).
 _SETTING_FLAGS = ("dataset", "data-dir", "categories", "test-fraction", "seed")
+
+#: The run-config keys that fix the held-out split, the model file's field for each and its type.
+_HELD_OUT_FIELDS = (("split", "split", str), ("test-fraction", "test_fraction", float), ("seed", "seed", int))
 
 
 @dataclass
@@ -200,9 +204,16 @@ def _data_spec(args: argparse.Namespace, meta: dict[str, Any], checkpoint: Path)
         raise ValueError(f"{checkpoint}: the model takes {image_size} px inputs, but image size {requested_size} "
                          f"was asked for; leave --image-size out (the model file's size is used)")
     values["image-size"] = image_size
-    seed_from = "--seed / --run-config" if "seed" in values else "the settings' default"
-    if "seed" not in values and isinstance(meta.get("seed"), int) and not isinstance(meta.get("seed"), bool):
-        values["seed"], seed_from = meta["seed"], "the model file"
+    # The held-out split is (split, test-fraction, seed): each from the command line, else the model file's
+    sources = {}
+    for key, field, kinds in _HELD_OUT_FIELDS:
+        recorded = meta.get(field)
+        if key in values:
+            sources[key] = f"--{key} / --run-config" if key in _SETTING_FLAGS else "--run-config"
+        elif isinstance(recorded, kinds) and not isinstance(recorded, bool):
+            values[key], sources[key] = recorded, "the model file"
+        else:
+            sources[key] = "the settings' default"
     if args.crop_size is not None:
         values["crop-size"] = args.crop_size
     elif meta["crop_size"] is not None:
@@ -219,7 +230,8 @@ def _data_spec(args: argparse.Namespace, meta: dict[str, Any], checkpoint: Path)
     if args.split == "held-out" and meta.get("dataset") not in (None, spec.dataset):
         log(logging.WARNING, "%s was trained on %s, not %s: every %s image is unseen; --split all scores them all",
             checkpoint, meta.get("dataset"), spec.dataset, spec.dataset)
-    held_out = {"split": spec.split, "test-fraction": spec.test_fraction, "seed": spec.seed, "seed-from": seed_from}
+    held_out = {"split": spec.split, "test-fraction": spec.test_fraction, "seed": spec.seed,
+                **{f"{key}-from": source for key, source in sources.items()}}
     return spec, held_out
 
 
@@ -346,8 +358,9 @@ def run(args: argparse.Namespace) -> int:
     items, source = _selected_items(spec, args.split, args.max_images)
     if not items:
         raise ValueError(f"{source}: no image selected (--split {args.split}, --max-images {args.max_images})")
-    which = (f"held-out split ({held_out['split']}, test-fraction {held_out['test-fraction']}, seed {held_out['seed']} "
-             f"from {held_out['seed-from']})" if args.split == "held-out" else "all images")
+    origins = "; ".join(f"{key} from {held_out[f'{key}-from']}" for key, _, _ in _HELD_OUT_FIELDS)
+    which = (f"held-out split ({held_out['split']}, test-fraction {held_out['test-fraction']}, seed {held_out['seed']}; "
+             f"{origins})" if args.split == "held-out" else "all images")
     log(logging.INFO, "evaluate %s (%s, %d px, crop %s) on %d %s images of %s: %s", checkpoint, meta["model"],
         spec.image_size, spec.input_crop_size or "none (whole images)", len(items), spec.dataset, source, which)
     results, predictions = evaluate_images(model, items, args.batch_size)

@@ -16,7 +16,8 @@ The data, model, batch size, learning rate, optimiser (and SGD's momentum), seed
 pyproject); only the centralised schedule (:class:`CentralSchedule`: epochs, per-epoch learning-rate
 schedule, zoom) is its own.
 
-Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size, dataset;
+Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size, dataset, the held-out
+split's split, test fraction and seed;
 :func:`mtf_grasp_app.grasp.checkpoint.save_model`) and ``history.json`` (per-epoch figures and the baselines).
 """
 
@@ -222,6 +223,7 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
         data.train.crop_size,  # None: whole images (Jacquard)
         standardise_input=settings.standardise_input,
         dataset=settings.dataset, epochs=schedule.epochs, test_accuracy=float(result.final_accuracy),
+        split=settings.data.split, test_fraction=settings.data.test_fraction, seed=settings.seed,
     )
     history_path = folder / "history.json"
     result.checkpoint, result.history = str(checkpoint), str(history_path)

@@ -92,8 +92,10 @@ def central_run(tiny_synthetic: Path, tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("central") / "run"
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("MTF_GRASP_CACHE", str(tmp_path_factory.getbasetemp() / "cache"))
+        # not the default seed and test fraction: evaluate must take the held-out split from the model file
         code = main(["train-central", "--data-dir", str(tiny_synthetic), "--image-size", "32", "--crop-size", "224",
-                     "--epochs", "2", "--batch-size", "8", "--threads", "1", "--out", str(run)])
+                     "--epochs", "2", "--batch-size", "8", "--threads", "1", "--seed", "5",
+                     "--test-fraction", "0.2", "--out", str(run)])
     assert code == 0
     return run
 
@@ -104,16 +106,26 @@ def test_the_held_out_accuracy_is_what_train_central_measured(central_run: Path,
     assert _evaluate("--checkpoint", str(central_run), "--data-dir", str(tiny_synthetic), "--out", str(out)) == 0
     history = json.loads((central_run / "history.json").read_text())
     summary = _summary(out)
-    assert summary["count"] == history["num_test"] == 3  # round(28 * 0.1)
+    assert summary["count"] == history["num_test"] == 6  # round(28 * 0.2)
     assert summary["accuracy"] == history["final_accuracy"]
     assert summary["checkpoint"]["path"] == str(central_run / MODEL_FILE)
     assert (summary["checkpoint"]["model"], summary["checkpoint"]["image_size"]) == ("ggcnn-lite", 32)
-    assert summary["data"]["split"] == "held-out" and summary["data"]["held-out"]["seed"] == 0
+    held_out = summary["data"]["held-out"]
+    assert summary["data"]["split"] == "held-out"
+    assert (held_out["split"], held_out["test-fraction"], held_out["seed"]) == ("image-wise", 0.2, 5)
+    assert {held_out[f"{key}-from"] for key in ("split", "test-fraction", "seed")} == {"the model file"}
     rows = _rows(out)
-    data = loading.load_data(data_spec(data_dir=tiny_synthetic, image_size=32))
+    data = loading.load_data(data_spec(data_dir=tiny_synthetic, image_size=32, seed=5, test_fraction=0.2))
+    assert data.test.sample_ids != loading.load_data(data_spec(data_dir=tiny_synthetic, image_size=32)).test.sample_ids
     assert [r["sample_id"] for r in rows] == data.test.sample_ids
     assert assert_rows_follow_the_metric(rows) == summary["successes"]
     assert f"grasp accuracy {summary['accuracy']:.1%}" in capsys.readouterr().out
+    # the command line still wins over the model file
+    assert _evaluate("--checkpoint", str(central_run), "--data-dir", str(tiny_synthetic), "--seed", "0",
+                     "--out", str(tmp_path / "seed0")) == 0
+    held_out = _summary(tmp_path / "seed0")["data"]["held-out"]
+    assert (held_out["seed"], held_out["seed-from"], held_out["test-fraction-from"]) == (
+        0, "--seed / --run-config", "the model file")
 
 
 def test_all_images_and_max_images(central_run: Path, tiny_synthetic: Path, tmp_path: Path):
@@ -269,7 +281,8 @@ def test_a_federated_model_on_its_own_held_out_split(federated_run: Path, tiny_s
     final = json.loads((federated_run / "results.json").read_text())["final"]
     assert summary["accuracy"] == final["accuracy"]
     assert summary["data"]["held-out"]["seed"] == 3  # the run's seed, read from its model.pt
-    assert summary["data"]["held-out"]["seed-from"] == "the model file"
+    assert {summary["data"]["held-out"][f"{key}-from"] for key in ("split", "test-fraction", "seed")} == {
+        "the model file"}
     assert summary["checkpoint"]["strategy"] == "mtf-avg"
     assert_rows_follow_the_metric(_rows(out))
 
