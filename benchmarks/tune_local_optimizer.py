@@ -17,6 +17,10 @@ Two alternatives that were measured and not adopted (docs/experiments.md, "FedNo
 step ``||sum_i p_i (x_i - x)||`` (its S is printed; it is not in the library), and
 ``--round-lr-schedule cosine`` trains round ``t`` of ``R`` at ``lr (1 + cos(pi (t - 1) / R)) / 2``
 for every strategy (the app keeps one lr for all rounds).
+
+``--score-on DIR`` scores the global model on every image of another synthetic set (``mtf-grasp synth
+--out DIR --seed S`` with a seed other than the built-in set's 0) instead of the grid's held-out test
+images, so a setting can be chosen on images the grid's test accuracy never sees; training is the same.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ from flwr.app import Array, ArrayRecord
 
 from mtf_grasp_app.commands.options import read_run_config_args
 from mtf_grasp_app.commands.train_central import LR_SCHEDULES, epoch_learning_rate
+from mtf_grasp_app.data.dataset import GraspDataset
+from mtf_grasp_app.data.loading import load_data
 from mtf_grasp_app.federation.robot import Phase, evaluate_arrays, load_robot_data, new_model, train_robot
 from mtf_grasp_app.grasp.threads import configure_threads
 from mtf_grasp_app.settings import load_settings
@@ -66,17 +72,33 @@ def fedavg_length_fednova(reference: ArrayRecord, records: list[ArrayRecord], we
         p / a for p, a in zip(proportions, normalisers, strict=True))
 
 
-def run_vanilla(config: dict, strategy: str, num_robots: int,
-                round_lr_schedule: str = "constant") -> list[tuple[float, float, float]]:
+def whole_set(settings, folder: str) -> list[GraspDataset]:
+    """Every image of the synthetic set in ``folder``, prepared as ``settings`` prepares its data."""
+    data = load_data(dataclasses.replace(settings.data, dataset="synthetic", data_dir=folder, categories="").resolved())
+    return [GraspDataset(data.train), GraspDataset(data.test)]
+
+
+def score(settings, arrays: ArrayRecord, parts: list[GraspDataset]) -> tuple[float, float]:
+    """Accuracy and loss over ``parts`` together (each part's mean weighted by its size)."""
+    stats = [evaluate_arrays(settings, arrays, part) for part in parts]
+    total = sum(s.num_examples for s in stats)
+    return (sum(s.accuracy * s.num_examples for s in stats) / total,
+            sum(s.loss * s.num_examples for s in stats) / total)
+
+
+def run_vanilla(config: dict, strategy: str, num_robots: int, round_lr_schedule: str = "constant",
+                score_on: str | None = None) -> list[tuple[float, float, float]]:
     """(accuracy, loss, S) after every round of vanilla ``strategy``.
 
     ``strategy`` is "fedavg", "fednova" (the paper's step), "fednova-capK" (the step bounded so
     that S is at most K: ``fednova-max-extrapolation = K``; K = 1 never extrapolates) or
-    "fednova-match" (:func:`fedavg_length_fednova`).
+    "fednova-match" (:func:`fedavg_length_fednova`). ``score_on``: a synthetic set scored whole
+    (:func:`whole_set`) instead of the held-out test split.
     """
     settings = load_settings({**config, "strategy": strategy.split("-")[0], "min-robots": num_robots})
     robots = [load_robot_data(settings, {"partition-id": i, "num-partitions": num_robots})
               for i in range(num_robots)]
+    scoring = whole_set(settings, score_on) if score_on else [robots[0].test]
     arrays = ArrayRecord(new_model(settings).state_dict())
     history = []
     for server_round in range(1, settings.num_server_rounds + 1):
@@ -98,8 +120,7 @@ def run_vanilla(config: dict, strategy: str, num_robots: int,
             spread = spread if bound is None else min(spread, bound)
         else:
             arrays, spread = weighted_average([u.arrays for u in updates], weights), 1.0
-        stats = evaluate_arrays(settings, arrays, robots[0].test)
-        history.append((stats.accuracy, stats.loss, spread))
+        history.append((*score(settings, arrays, scoring), spread))
     return history
 
 
@@ -115,6 +136,8 @@ def main() -> None:
     parser.add_argument("--strategies", nargs="+", default=["fedavg", "fednova"])
     parser.add_argument("--round-lr-schedule", choices=LR_SCHEDULES, default="constant",
                         help="the local lr over the global rounds (the app: constant)")
+    parser.add_argument("--score-on", metavar="DIR",
+                        help="score on every image of this synthetic set instead of the held-out test split")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     configure_threads(args.threads)
@@ -125,7 +148,7 @@ def main() -> None:
                   "optimizer": args.optimizer, "momentum": momentum, "lr": lr}
         for strategy in args.strategies:
             started = time.perf_counter()
-            history = run_vanilla(config, strategy, args.num_robots, args.round_lr_schedule)
+            history = run_vanilla(config, strategy, args.num_robots, args.round_lr_schedule, args.score_on)
             accs = " ".join(f"{a * 100:.0f}" for a, _, _ in history)
             print(f"{strategy:8s} {beta:5.2f} {seed:4d} {args.optimizer:9s} {momentum:8.2f} {lr:6.3g} | "
                   f"{history[-1][0] * 100:8.1f}  {max(a for a, _, _ in history) * 100:8.1f}  "
