@@ -359,8 +359,8 @@ def run(args: argparse.Namespace) -> int:
     if not items:
         raise ValueError(f"{source}: no image selected (--split {args.split}, --max-images {args.max_images})")
     origins = "; ".join(f"{key} from {held_out[f'{key}-from']}" for key, _, _ in _HELD_OUT_FIELDS)
-    which = (f"held-out split ({held_out['split']}, test-fraction {held_out['test-fraction']}, seed {held_out['seed']}; "
-             f"{origins})" if args.split == "held-out" else "all images")
+    which = (f"held-out split ({held_out['split']}, test-fraction {held_out['test-fraction']}, "
+             f"seed {held_out['seed']}; {origins})" if args.split == "held-out" else "all images")
     log(logging.INFO, "evaluate %s (%s, %d px, crop %s) on %d %s images of %s: %s", checkpoint, meta["model"],
         spec.image_size, spec.input_crop_size or "none (whole images)", len(items), spec.dataset, source, which)
     results, predictions = evaluate_images(model, items, args.batch_size)
