@@ -59,7 +59,7 @@ from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model
 from mtf_grasp_app.grasp.metric import match_grasp
 from mtf_grasp_app.grasp.threads import configure_threads
-from mtf_grasp_app.settings import load_settings
+from mtf_grasp_app.settings import ConfigError, load_settings
 
 __all__ = ["CSV_COLUMNS", "SPLITS", "ImageResult", "SelectedImage", "configure_parser", "evaluate_images", "run",
            "worst_first"]
@@ -218,7 +218,12 @@ def _data_spec(args: argparse.Namespace, meta: dict[str, Any], checkpoint: Path)
         values["crop-size"] = args.crop_size
     elif meta["crop_size"] is not None:
         values["crop-size"] = int(meta["crop_size"])
-    settings = load_settings(values)
+    try:
+        settings = load_settings(values)
+    except ConfigError as error:
+        if sources.get(error.key) == "the model file":  # a corrupt or hand-edited model file
+            raise ValueError(f"{checkpoint}: its recorded {error}") from None
+        raise
     spec = settings.data
     if meta["crop_size"] is None and spec.input_crop_size is not None and args.crop_size is None:
         log(logging.WARNING, "%s was trained on whole images (no crop); %s images are cut to crop-size %d around "

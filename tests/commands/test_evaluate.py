@@ -21,7 +21,7 @@ from mtf_grasp_app.commands.predict import predict_image, read_annotations
 from mtf_grasp_app.data import loading
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.images import load_rgbd
-from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, save_model
+from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model, save_model
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.metric import angle_difference, match_grasp, rectangle_iou
 from mtf_grasp_app.grasp.models import build_model
@@ -307,4 +307,10 @@ def test_bad_input_is_refused_naming_the_file(federated_run: Path, central_run: 
         _evaluate("--checkpoint", str(central_run), "--dataset", "jacquard", "--out", out)
     with pytest.raises(ValueError, match="--max-images must be >= 1"):
         _evaluate("--checkpoint", str(central_run), "--max-images", "0", "--out", out)
+    # a model file whose recorded held-out split is not one: refused naming the file and the key
+    model, meta = load_model(central_run)
+    odd = save_model(tmp_path / "odd.pt", meta["model"], model.state_dict(), meta["image_size"], meta["crop_size"],
+                     split="sideways", test_fraction=0.2, seed=5)
+    with pytest.raises(ValueError, match=r"odd.pt: its recorded run config 'split'"):
+        _evaluate("--checkpoint", str(odd), "--data-dir", str(tiny_synthetic), "--out", out)
     assert not (tmp_path / "eval").exists()  # nothing written on refusal
