@@ -69,7 +69,8 @@ class Scored:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--central", type=Path, nargs="+", required=True, help="train-central output folders")
+    parser.add_argument("--central", type=Path, nargs="*", default=[],
+                        help="train-central output folders (the upper bound; none: that part is left out)")
     parser.add_argument("--cells", type=Path, nargs="+", required=True, help="experiments folders")
     parser.add_argument("--fresh", type=Path, required=True, help="a synthetic set written with another seed")
     parser.add_argument("--csv", type=Path, help="write every model's figures here")
@@ -233,9 +234,12 @@ def main(argv: list[str] | None = None) -> int:
     central = [score(folder, args.fresh, cache) for folder in args.central]
     cells = [score(folder.parent, args.fresh, cache)
              for root in args.cells for folder in sorted(root.glob(f"*/{MODEL_FILE}"))]
-    any_set = central[0]
-    print(f"fresh set {args.fresh}: {len(any_set.fresh)} images; each seed's test split: {len(any_set.test)} images\n")
-    print_upper_bound(central, cells)
+    if not cells:
+        raise SystemExit(f"no {MODEL_FILE} under {', '.join(map(str, args.cells))}")
+    print(f"fresh set {args.fresh}: {len(cells[0].fresh)} images; "
+          f"each seed's test split: {len(cells[0].test)} images\n")
+    if central:
+        print_upper_bound(central, cells)
     print_fednova_gaps(cells)
     print_tables(cells)
     if args.csv:
