@@ -101,6 +101,10 @@ def successes(model: torch.nn.Module, dataset: GraspDataset) -> np.ndarray:
 
 
 def score(folder: Path, fresh: Path, cache: dict) -> Scored:
+    """``folder``'s model on its run's test split (checked against the recorded figure) and on ``fresh``.
+
+    ``cache`` keeps each prepared dataset, keyed by its data spec, across the models.
+    """
     config, recorded = run_config(folder)
     settings = load_settings({key: config[key] for key in DATA_KEYS if key in config})
     model, _ = load_model(folder / MODEL_FILE)
