@@ -32,7 +32,7 @@ from mtf_grasp_app.grasp.checkpoint import load_model  # noqa: E402
 from mtf_grasp_app.grasp.decode import JAW_FRACTION, decode_grasps  # noqa: E402
 from mtf_grasp_app.grasp.geometry import Grasp  # noqa: E402
 from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
-from mtf_grasp_app.settings import RunSettings  # noqa: E402
+from mtf_grasp_app.settings import load_settings  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -67,9 +67,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)
     model, meta = load_model(args.checkpoint)
-    spec = dataclasses.replace(RunSettings().data, image_size=int(meta["image_size"]))
+    # the held-out split the model's training used, where its model.pt records it (else the defaults')
+    held_out = {key: meta[field] for key, field in (("split", "split"), ("test-fraction", "test_fraction"),
+                                                     ("seed", "seed")) if field in meta}
+    spec = dataclasses.replace(load_settings(held_out).data, image_size=int(meta["image_size"]))
     data = load_data(spec)
-    print(f"{args.checkpoint}: {meta['model']}, {meta['image_size']} px")
+    print(f"{args.checkpoint}: {meta['model']}, {meta['image_size']} px, held-out split "
+          f"{spec.split} / {spec.test_fraction} / seed {spec.seed}")
     for name in args.split:
         dataset = GraspDataset(getattr(data, name))
         with torch.no_grad():
