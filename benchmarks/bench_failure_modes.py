@@ -26,6 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
+from mtf_grasp_app.commands.evaluate import recorded_held_out  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import load_model  # noqa: E402
@@ -68,9 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     model, meta = load_model(args.checkpoint)
     # the held-out split the model's training used, where its model.pt records it (else the defaults')
-    held_out = {key: meta[field] for key, field in (("split", "split"), ("test-fraction", "test_fraction"),
-                                                     ("seed", "seed")) if field in meta}
-    spec = dataclasses.replace(load_settings(held_out).data, image_size=int(meta["image_size"]))
+    spec = dataclasses.replace(load_settings(recorded_held_out(meta)).data, image_size=int(meta["image_size"]))
     data = load_data(spec)
     print(f"{args.checkpoint}: {meta['model']}, {meta['image_size']} px, held-out split "
           f"{spec.split} / {spec.test_fraction} / seed {spec.seed}")

@@ -46,8 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model  # noqa: E402
-from mtf_grasp_app.grasp.decode import decode_grasps  # noqa: E402
-from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
+from mtf_grasp_app.grasp.training import top_grasp_succeeds  # noqa: E402
 from mtf_grasp_app.settings import load_settings  # noqa: E402
 
 #: The run-config keys that decide which images a run trained and was tested on, and how they were prepared.
@@ -62,7 +61,6 @@ class Scored:
     name: str
     folder: str  # the experiments folder (or the central run's parent)
     seed: int
-    recorded: float  # the run's own final test accuracy
     test: np.ndarray
     fresh: np.ndarray
 
@@ -95,8 +93,7 @@ def successes(model: torch.nn.Module, dataset: GraspDataset) -> np.ndarray:
         for start in range(0, len(dataset), 64):
             batch = torch.stack([dataset[i][0] for i in range(start, min(start + 64, len(dataset)))])
             for offset, maps in enumerate(model(batch).numpy()):
-                grasps = decode_grasps(maps) if np.isfinite(maps).all() else []
-                verdicts.append(bool(grasps) and is_grasp_success(grasps[0], dataset.ground_truth(start + offset)))
+                verdicts.append(bool(top_grasp_succeeds(maps, dataset.ground_truth(start + offset))))
     return np.array(verdicts, dtype=bool)
 
 
@@ -119,7 +116,7 @@ def score(folder: Path, fresh: Path, cache: dict) -> Scored:
     if not math.isclose(test.mean(), recorded, abs_tol=1e-9):
         raise RuntimeError(f"{folder}: recomputed test accuracy {test.mean():.4f} != recorded {recorded:.4f}")
     fresh_verdicts = np.concatenate([successes(model, part) for part in cache[fresh_spec]])
-    return Scored(folder.name, folder.parent.name, settings.seed, recorded, test, fresh_verdicts)
+    return Scored(folder.name, folder.parent.name, settings.seed, test, fresh_verdicts)
 
 
 def paired_standard_error(a: np.ndarray, b: np.ndarray) -> float:

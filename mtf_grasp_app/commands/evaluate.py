@@ -81,6 +81,16 @@ _SETTING_FLAGS = ("dataset", "data-dir", "categories", "test-fraction", "seed")
 _HELD_OUT_FIELDS = (("split", "split", str), ("test-fraction", "test_fraction", float), ("seed", "seed", int))
 
 
+def recorded_held_out(meta: dict[str, Any]) -> dict[str, object]:
+    """The held-out split's run-config values that a model file records.
+
+    train-central's and a federated run's ``model.pt`` record ``split``, ``test-fraction`` and ``seed``;
+    a field the file lacks, or holds with another type, is left out.
+    """
+    return {key: meta[field] for key, field, kind in _HELD_OUT_FIELDS
+            if isinstance(meta.get(field), kind) and not isinstance(meta.get(field), bool)}
+
+
 @dataclass
 class ImageResult:
     """One image's verdict; the grasp fields are None when the model found no grasp.
@@ -205,13 +215,12 @@ def _data_spec(args: argparse.Namespace, meta: dict[str, Any], checkpoint: Path)
                          f"was asked for; leave --image-size out (the model file's size is used)")
     values["image-size"] = image_size
     # The held-out split is (split, test-fraction, seed): each from the command line, else the model file's
-    sources = {}
-    for key, field, kinds in _HELD_OUT_FIELDS:
-        recorded = meta.get(field)
+    sources, recorded = {}, recorded_held_out(meta)
+    for key, _, _ in _HELD_OUT_FIELDS:
         if key in values:
             sources[key] = f"--{key} / --run-config" if key in _SETTING_FLAGS else "--run-config"
-        elif isinstance(recorded, kinds) and not isinstance(recorded, bool):
-            values[key], sources[key] = recorded, "the model file"
+        elif key in recorded:
+            values[key], sources[key] = recorded[key], "the model file"
         else:
             sources[key] = "the settings' default"
     if args.crop_size is not None:

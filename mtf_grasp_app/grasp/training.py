@@ -41,6 +41,7 @@ __all__ = [
     "train_local",
     "EvalStats",
     "evaluate",
+    "top_grasp_succeeds",
     "oracle_accuracy",
     "GroundTruthDataset",
 ]
@@ -295,7 +296,7 @@ def evaluate(model: nn.Module, dataset: GroundTruthDataset, batch_size: int = 32
             pred = model(x.to(placed, non_blocking=True))
             loss_sum += float(grasp_loss(pred, y.to(placed, non_blocking=True))) * len(x)
             for maps in pred.float().cpu().numpy():
-                success = _top_grasp_succeeds(maps, dataset.ground_truth(index))
+                success = top_grasp_succeeds(maps, dataset.ground_truth(index))
                 if success is None:
                     non_finite += 1
                 elif success:
@@ -329,12 +330,12 @@ def oracle_accuracy(dataset: GroundTruthDataset) -> float:
     """
     if len(dataset) == 0:
         raise ValueError("oracle_accuracy got an empty dataset")
-    successes = sum(bool(_top_grasp_succeeds(dataset[i][1].numpy(), dataset.ground_truth(i)))
+    successes = sum(bool(top_grasp_succeeds(dataset[i][1].numpy(), dataset.ground_truth(i)))
                     for i in range(len(dataset)))
     return successes / len(dataset)
 
 
-def _top_grasp_succeeds(maps: np.ndarray, ground_truth: np.ndarray) -> bool | None:
+def top_grasp_succeeds(maps: np.ndarray, ground_truth: np.ndarray) -> bool | None:
     """Whether the top-1 grasp decoded from ``maps`` ``(4, S, S)`` matches ``ground_truth``.
 
     None for maps that are not finite: a diverged model's image is scored as a failure instead
