@@ -56,6 +56,7 @@ from flwr.app import Array, ArrayRecord
 
 __all__ = [
     "weighted_average",
+    "cast_like",
     "effective_steps",
     "check_max_extrapolation",
     "fednova_aggregate",
@@ -144,6 +145,16 @@ def fednova_extrapolation(weights: Sequence[float], normalisers: Sequence[float]
     quantity skew at fixed epochs ``S`` is 2-4 (docs/experiments.md, "Why vanilla FedNova collapsed").
     """
     return effective_steps(weights, normalisers) * _inverse_steps(_proportions(weights), normalisers)
+
+
+def cast_like(record: ArrayRecord, like: ArrayRecord) -> ArrayRecord:
+    """``record``'s arrays in the dtypes of ``like``'s (same keys), integers rounded to the nearest.
+
+    What Flower's own FedAvg loses: its ``aggregate_arrayrecords`` multiplies every array by a float
+    weight, so an integer array (BatchNorm's ``num_batches_tracked``) comes back float64, and the
+    next round's replies, int64 again, no longer match the global model's dtype.
+    """
+    return _to_record({key: array.numpy() for key, array in record.items()}, like)
 
 
 def weighted_average(records: Sequence[ArrayRecord], weights: Sequence[float]) -> ArrayRecord:

@@ -4,10 +4,11 @@ Flower's node sampling waits without bound for ``min_train_nodes`` and draws nod
 unseeded ``random`` module; its FedAvg aggregates whatever arrives, NaN included, in arrival order.
 :class:`ScreenedRounds` sends each round to the known robots still connected, screens every reply
 (:func:`strategies.replies.update_from_reply`: errors, wrong keys/shapes/dtypes, NaN/Inf,
-implausible numbers), refuses a new model that is not finite (the previous one stays), keeps
-the round's failures and timeline (:mod:`strategies.timeline`) for results files, aggregates in
-robot-key order (reproducible sums) and stops with :class:`~strategies.errors.NotEnoughUpdates`
-below ``min_updates`` (Flower's loop cannot retry a round).
+implausible numbers), keeps the global model's dtypes (Flower's FedAvg turns an integer array, such
+as BatchNorm's ``num_batches_tracked``, into float64), refuses a new model that is not finite (the
+previous one stays), keeps the round's failures and timeline (:mod:`strategies.timeline`) for
+results files, aggregates in robot-key order (reproducible sums) and stops with
+:class:`~strategies.errors.NotEnoughUpdates` below ``min_updates`` (Flower's loop cannot retry a round).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from flwr.common import log
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg, Result
 
-from .aggregation import model_problem
+from .aggregation import cast_like, model_problem
 from .claims import ReplyLimits, TrainClaim
 from .errors import NotEnoughUpdates
 from .fednova import FedNova
@@ -105,7 +106,7 @@ class ScreenedRounds:
 
     def aggregate_train(self, server_round: int,
                         replies: Iterable[Message]) -> tuple[ArrayRecord | None, MetricRecord | None]:
-        """Screen the replies, record failures, aggregate the usable ones in key order."""
+        """Screen the replies, record failures, aggregate the usable ones in key order, in the global model's dtypes."""
         replies = list(replies)
         failures: dict[str, str] = {}
         usable = []
@@ -143,6 +144,7 @@ class ScreenedRounds:
         self.last_model_refused = None  # FedNova's aggregate_train sets it when it refuses its model
         arrays, metrics = super().aggregate_train(server_round, usable)  # type: ignore[misc]
         if arrays is not None:
+            arrays = cast_like(arrays, self._current_arrays)  # Flower's FedAvg returns integer arrays as float64
             self.last_model_refused = model_problem(arrays, self.limits.max_abs_weight)
         if arrays is not None and self.last_model_refused is not None:
             # Flower's loop keeps the previous global model when aggregate_train returns none

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from flwr.app import ConfigRecord
+from flwr.app import Array, ConfigRecord
 
 from strategies.errors import NotEnoughUpdates
 from strategies.local_grid import LocalGrid
@@ -40,6 +40,28 @@ def test_failures_are_recorded_and_the_rest_aggregated(strategy_class):
     assert strategy.last_failures["6"] == "not connected"
     assert strategy.last_updates == N - 3
     assert np.isfinite(result.arrays["w"].numpy()).all()
+
+
+@pytest.mark.parametrize("strategy_class", [ScreenedFedAvg, ScreenedFedNova])
+def test_an_integer_array_keeps_its_dtype_round_after_round(strategy_class):
+    # Prepare: a model with an int64 step counter, like BatchNorm's num_batches_tracked
+    initial = toy_app.initial_arrays()
+    initial["n"] = Array(np.array(0, dtype=np.int64))
+    grid = LocalGrid(toy_app.make_app(relay=False), toy_app.node_configs(N))
+    strategy = strategy_class(robot_keys=KEYS, **VANILLA)
+
+    # Execute: two rounds (Flower's own FedAvg returns the counter as float64 after round 1, and
+    # round 2's int64 replies would then be refused for their dtype)
+    result = strategy.start(grid, initial, num_rounds=2, timeout=7, train_config=ConfigRecord({EPOCHS: 1}))
+
+    # Assert: every robot counted in round 2; the counter is the rounded sample-weighted mean of the
+    # robots' steps, twice (FedNova's paper step moves it by tau_eff, the same mean)
+    assert strategy.last_failures == {} and strategy.last_updates == N
+    robots = [toy_app.ROBOTS[p] for p in range(N)]
+    mean_steps = sum(sum(counts) * steps for counts, steps in robots) / sum(sum(counts) for counts, _ in robots)
+    counter = result.arrays["n"].numpy()
+    assert counter.dtype == np.int64 and counter.shape == ()
+    assert int(counter) == round(round(mean_steps) + mean_steps)
 
 
 def test_too_few_updates_stop_with_the_resumed_round_number():

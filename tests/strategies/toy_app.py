@@ -59,13 +59,21 @@ def robot(context: Context) -> tuple[int, tuple[int, ...], int]:
     return pid, counts, steps
 
 
+def _trained(value: np.ndarray, num_steps: int, pid: int) -> np.ndarray:
+    """A weight moves by ``num_steps * STEP * (pid + 1)``; an integer array counts the steps (as BatchNorm's
+    ``num_batches_tracked`` does) and keeps its dtype."""
+    if np.issubdtype(value.dtype, np.integer):
+        return np.asarray(value + num_steps, dtype=value.dtype)  # a 0-d array stays an array
+    return np.asarray(value + np.float32(num_steps * STEP * (pid + 1)))
+
+
 def local_train(arrays: ArrayRecord, context: Context, epochs: int) -> tuple[ArrayRecord, MetricRecord]:
     pid, counts, steps = robot(context)
     fail_on = context.node_config.get("fail-on")
     if fail_on is not None and str(fail_on) == "always":
         raise RuntimeError(f"robot {pid} is configured to fail")
     num_steps = epochs * steps
-    out = ArrayRecord({k: Array(v.numpy() + np.float32(num_steps * STEP * (pid + 1))) for k, v in arrays.items()})
+    out = ArrayRecord({k: Array(_trained(v.numpy(), num_steps, pid)) for k, v in arrays.items()})
     if context.node_config.get("poison"):
         out = ArrayRecord({k: Array(np.full_like(v.numpy(), np.nan)) for k, v in arrays.items()})
     metrics = MetricRecord({NUM_EXAMPLES: sum(counts), NUM_STEPS: num_steps, NORMALISER: float(num_steps)})
