@@ -3,7 +3,7 @@
 Usage (from the repository root, nothing else running)::
 
     python benchmarks/bench_training.py                # all models, sizes 96 and 224, 1 and 2 threads
-    python benchmarks/bench_training.py --models ggcnn-lite --sizes 96 --threads 2 --skip-data
+    python benchmarks/bench_training.py --models grconvnet-lite --sizes 48 --threads 1 --skip-data
     python benchmarks/bench_training.py --device cuda --threads 1 --skip-data --trainers 0   # on a GPU
     python benchmarks/bench_training.py --compare --repeats 8 --min-seconds 1.5   # CPU options, interleaved
 
@@ -52,6 +52,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mtf_grasp_app.grasp.devices import resolve_device  # noqa: E402
 from mtf_grasp_app.grasp.models import MODEL_NAMES, build_model  # noqa: E402
 from mtf_grasp_app.grasp.training import grasp_loss  # noqa: E402
+from mtf_grasp_app.settings import RunSettings  # noqa: E402
 
 
 def training_throughput(
@@ -465,8 +466,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-data", action="store_true", help="skip the data-loading measurement")
     parser.add_argument("--device", default="cpu",
                         help="where the throughput is measured: auto, cpu, cuda or cuda:N (default cpu)")
-    parser.add_argument("--default-model", default="ggcnn-lite")
-    parser.add_argument("--default-size", type=int, default=96)
+    defaults = RunSettings()
+    parser.add_argument("--default-model", default=defaults.model, help=f"default: the app's, {defaults.model}")
+    parser.add_argument("--default-size", type=int, default=defaults.image_size,
+                        help=f"default: the app's, {defaults.image_size}")
     parser.add_argument("--default-threads", type=int, default=2)
     parser.add_argument("--trainers", type=int, default=2,
                         help="one-thread trainers run side by side for the schedule estimate (0: skip)")

@@ -82,9 +82,9 @@ class RunSettings:
     partitioning: str = "quantity"
     beta: float = 0.5
     alpha: float = 0.5
-    model: str = "ggcnn-lite"
+    model: str = "grconvnet-lite"
     standardise_input: bool = False
-    image_size: int = 96
+    image_size: int = 48
     crop_size: int = 224
     batch_size: int = 8
     lr: float = 1e-3

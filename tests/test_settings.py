@@ -57,7 +57,7 @@ def message_types(grid: LocalGrid) -> set[str]:
         ({"image-size": 44}, "image-size", "must be a multiple of 8, got 44"),
         ({"model": "equivariant", "image-size": 20}, "image-size", "must be a multiple of 8, got 20"),
         ({"model": "resnet"}, "model",
-         "'resnet' is not one of ggcnn-lite, ggcnn, grconvnet, grconvnet-lite, equivariant"),
+         "'resnet' is not one of grconvnet-lite, ggcnn-lite, ggcnn, grconvnet, equivariant"),
         ({"fednova-max-extrapolation": 0.9}, "fednova-max-extrapolation", "must be >= 1 (or 0: the FedNova paper's"),
         ({"fednova-max-extrapolation": -1.0}, "fednova-max-extrapolation", "must be >= 1"),
     ],

@@ -109,7 +109,7 @@ def test_the_held_out_accuracy_is_what_train_central_measured(central_run: Path,
     assert summary["count"] == history["num_test"] == 6  # round(28 * 0.2)
     assert summary["accuracy"] == history["final_accuracy"]
     assert summary["checkpoint"]["path"] == str(central_run / MODEL_FILE)
-    assert (summary["checkpoint"]["model"], summary["checkpoint"]["image_size"]) == ("ggcnn-lite", 32)
+    assert (summary["checkpoint"]["model"], summary["checkpoint"]["image_size"]) == ("grconvnet-lite", 32)
     held_out = summary["data"]["held-out"]
     assert summary["data"]["split"] == "held-out"
     assert (held_out["split"], held_out["test-fraction"], held_out["seed"]) == ("image-wise", 0.2, 5)

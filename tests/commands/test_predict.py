@@ -134,7 +134,7 @@ def test_predict_loads_the_model_of_train_central(tiny_synthetic: Path, tmp_path
     capsys.readouterr()
     _predict_on_a_synthetic_view(run / "model.pt", tiny_synthetic, tmp_path / "central.png")
     printed = capsys.readouterr().out
-    assert "crop 224x224 px" in printed and "model input 32 px, model ggcnn-lite" in printed
+    assert "crop 224x224 px" in printed and "model input 32 px, model grconvnet-lite" in printed
     assert "against 4 annotated rectangles" in printed
 
 
@@ -152,7 +152,7 @@ def test_predict_loads_the_model_of_a_federated_run(tiny_synthetic: Path, tmp_pa
     serve(config)
     model_file = tmp_path / "fed" / "model.pt"
     model, meta = load_model(model_file)
-    assert (meta["model"], meta["image_size"], meta["crop_size"]) == ("ggcnn-lite", 32, 224)
+    assert (meta["model"], meta["image_size"], meta["crop_size"]) == ("grconvnet-lite", 32, 224)
     assert (meta["dataset"], meta["strategy"], meta["rounds"]) == ("synthetic", "mtf-avg", 1)
     # it is the final global model: it scores what the run recorded on the server's test set
     final = json.loads((tmp_path / "fed" / "results.json").read_text())["final"]
@@ -162,7 +162,7 @@ def test_predict_loads_the_model_of_a_federated_run(tiny_synthetic: Path, tmp_pa
     capsys.readouterr()
     _predict_on_a_synthetic_view(model_file, tiny_synthetic, tmp_path / "fed.png")
     printed = capsys.readouterr().out
-    assert "crop 224x224 px" in printed and "model input 32 px, model ggcnn-lite" in printed
+    assert "crop 224x224 px" in printed and "model input 32 px, model grconvnet-lite" in printed
 
 
 def test_jacquard_models_of_both_writers_store_no_crop(jacquard_dir: Path, tmp_path: Path, capsys):
@@ -180,7 +180,7 @@ def test_jacquard_models_of_both_writers_store_no_crop(jacquard_dir: Path, tmp_p
     assert load_model(tmp_path / "central")[1]["crop_size"] is None
     settings = RunSettings(dataset="jacquard", data_dir=str(jacquard_dir), image_size=32, crop_size=224)
     recorder = RunRecorder(tmp_path / "fed", settings, 0, 0)
-    recorder.save_model(ArrayRecord(build_model("ggcnn-lite").state_dict()))
+    recorder.save_model(ArrayRecord(build_model(settings.model).state_dict()))
     assert load_model(tmp_path / "fed")[1]["crop_size"] is None
 
     stem = jacquard_dir / "1a9fa4c269cfcc1b738e43095496b061" / "0_1a9fa4c269cfcc1b738e43095496b061"

@@ -73,7 +73,7 @@ def test_train_central_reports_epochs_baselines_and_a_reloadable_checkpoint(tiny
 
     model, meta = load_model(out / "model.pt")
     described = (meta["model"], meta["image_size"], meta["crop_size"], meta["dataset"])
-    assert described == ("ggcnn-lite", 32, 64, "synthetic")
+    assert described == ("grconvnet-lite", 32, 64, "synthetic")
     data = loading.load_data(settings.data)
     reloaded = evaluate(model, GraspDataset(data.test), batch_size=32)
     assert reloaded.accuracy == summary["final_accuracy"]
@@ -121,7 +121,7 @@ def test_command_on_generated_synthetic_data(small_synthetic: Path, tmp_path: Pa
     ])
     assert code == 0
     printed = capsys.readouterr().out
-    assert "6 train / 2 test images, model ggcnn-lite" in printed
+    assert "6 train / 2 test images, model grconvnet-lite" in printed
     assert "baseline untrained model" in printed and "baseline fixed grasp" in printed
     assert "final test accuracy" in printed
     assert (out / "model.pt").is_file() and (out / "history.json").is_file()

@@ -65,10 +65,11 @@ def test_every_robot_holds_the_final_model_and_predict_runs_from_one(tiny_synthe
     for path in final["delivered"].values():
         model, meta = load_model(path)
         assert state_dict_digest(model.state_dict()) == server  # the server's final global model, bit for bit
-        assert (meta["model"], meta["image_size"], meta["crop_size"], meta["run"]) == ("ggcnn-lite", 32, 224, "seven")
+        described = (meta["model"], meta["image_size"], meta["crop_size"], meta["run"])
+        assert described == ("grconvnet-lite", 32, 224, "seven")
     capsys.readouterr()
     _predict_on_a_synthetic_view(Path(final["delivered"]["4"]), tiny_synthetic, tmp_path / "robot-4.png")
-    assert "model input 32 px, model ggcnn-lite" in capsys.readouterr().out
+    assert "model input 32 px, model grconvnet-lite" in capsys.readouterr().out
 
 
 def test_model_dir_of_the_node_config_is_where_a_robot_keeps_it(tiny_synthetic, tmp_path):

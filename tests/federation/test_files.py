@@ -156,7 +156,7 @@ def one_round_checkpoint(tiny_synthetic, tmp_path_factory) -> tuple[dict, Path]:
 @pytest.mark.parametrize(
     "changes, named",
     [
-        ({"model": "ggcnn"}, ["model (checkpoint 'ggcnn-lite', now 'ggcnn')"]),
+        ({"model": "ggcnn"}, ["model (checkpoint 'grconvnet-lite', now 'ggcnn')"]),
         ({"image-size": 40}, ["image-size (checkpoint 32, now 40)"]),
         ({"seed": 4, "strategy": "fedavg"}, ["strategy (checkpoint 'mtf-avg', now 'fedavg')",
                                              "seed (checkpoint 3, now 4)"]),

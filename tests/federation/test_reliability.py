@@ -383,6 +383,8 @@ def test_simulation_with_several_faults_finishes_and_records_each(tiny_synthetic
     low-level robot 2 sleeps 12 s, past an 8 s phase-timeout.
     """
     from mtf_grasp_app.commands.flower_processes import simulate
+    from mtf_grasp_app.grasp.models import build_model
+    from mtf_grasp_app.settings import RunSettings
 
     config = {
         "data-dir": str(tiny_synthetic), "output-dir": str(tmp_path), "run-name": "faults",
@@ -397,8 +399,9 @@ def test_simulation_with_several_faults_finishes_and_records_each(tiny_synthetic
     tiers = {r["partition-id"]: r["tier"] for r in res["ranking"]}
     assert tiers == {0: "top", 1: "top", 2: "low", 3: "low", 4: "low"}
     first, second = res["rounds"]
+    first_array = next(iter(build_model(RunSettings().model).state_dict()))  # the default model's
     assert first["failures"] == {"3": "error reply: injected fault: robot 3 fails (inject-fault)",
-                                 "4": "array 'encoder.0.weight' holds NaN or Inf"}
+                                 "4": f"array {first_array!r} holds NaN or Inf"}
     assert first["updates"] == 3
     assert second["failures"] == {"1": "error reply: injected fault: robot 1 fails (inject-fault)",
                                   "2": "no reply within 8s"}

@@ -51,7 +51,6 @@ def test_ggcnn_lite_is_ggcnn_with_narrow_outer_layers_and_5x5_kernels() -> None:
     model = build_model("ggcnn-lite")
     assert count_parameters(model) == by_hand == 19_476
     assert [m.kernel_size for m in model.encoder if hasattr(m, "kernel_size")] == [(5, 5), (5, 5), (3, 3)]
-    assert MODEL_NAMES[0] == "ggcnn-lite"  # the CPU default comes first
 
 
 def test_count_parameters_can_include_frozen_ones() -> None:
@@ -84,7 +83,7 @@ def test_keyword_arguments_reach_the_constructor() -> None:
 
 
 def test_bad_names_and_inputs_are_rejected() -> None:
-    with pytest.raises(ValueError, match="valid names: ggcnn-lite, ggcnn, grconvnet, grconvnet-lite, equivariant"):
+    with pytest.raises(ValueError, match="valid names: grconvnet-lite, ggcnn-lite, ggcnn, grconvnet, equivariant"):
         build_model("resnet")
     with pytest.raises(ValueError, match="divisible by 8"):
         build_model("ggcnn")(torch.zeros(1, 4, 60, 60))
@@ -213,6 +212,14 @@ def test_grconvnet_lite_is_grconvnet_at_a_quarter_of_the_width() -> None:
     assert {k: v.shape for k, v in lite.state_dict().items()} == {k: v.shape for k, v in quarter.state_dict().items()}
     first = lite.down[0][0]
     assert (first.in_channels, first.out_channels, first.kernel_size) == (4, 8, (9, 9))  # published: 4 -> 32
+
+
+def test_the_default_model_comes_first_and_is_grconvnet_lite_at_48_px() -> None:
+    from mtf_grasp_app.settings import RunSettings
+
+    defaults = RunSettings()
+    assert MODEL_NAMES[0] == defaults.model == "grconvnet-lite"  # the CPU default comes first
+    assert defaults.image_size == 48  # docs/pipeline.md: as accurate as 96 px at a third of the time
 
 
 def _receptive_field(name: str, size: int = 96) -> tuple[int, int]:

@@ -5,11 +5,11 @@ Every network maps an input ``(B, 4, S, S)`` RGB-D (channel 0 depth) to raw maps
 
 One network per module, each written from its published description (see docs/models.md):
 
-* ``"ggcnn-lite"``: the CPU default, a narrower ``"ggcnn"`` (19,476 parameters),
-  :mod:`~mtf_grasp_app.grasp.models.ggcnn`;
-* ``"ggcnn"``: GG-CNN class (69,812 parameters), :mod:`~mtf_grasp_app.grasp.models.ggcnn`;
+* ``"grconvnet-lite"``: the CPU default, ``"grconvnet"`` at a quarter of the width (121,676
+  parameters), :mod:`~mtf_grasp_app.grasp.models.grconvnet`;
+* ``"ggcnn-lite"``: a narrower ``"ggcnn"`` (19,476 parameters), :mod:`~mtf_grasp_app.grasp.models.ggcnn`;
+* ``"ggcnn"``: GG-CNN class (69,812 parameters), the same module;
 * ``"grconvnet"``: GR-ConvNet class (~1.9 M parameters), :mod:`~mtf_grasp_app.grasp.models.grconvnet`;
-* ``"grconvnet-lite"``: ``"grconvnet"`` at a quarter of the width (121,676 parameters), the same module;
 * ``"equivariant"``: the paper's D4-equivariant net, :mod:`~mtf_grasp_app.grasp.models.equivariant`.
 
 Importing this package loads neither torch nor any network, so the run settings can list
@@ -29,10 +29,10 @@ __all__ = ["MODEL_REGISTRY", "MODEL_NAMES", "build_model", "count_parameters"]
 
 #: model name -> ``"module:attribute"`` of the factory taking the model's keyword arguments
 MODEL_REGISTRY: dict[str, str] = {
+    "grconvnet-lite": "mtf_grasp_app.grasp.models.grconvnet:grconvnet_lite",
     "ggcnn-lite": "mtf_grasp_app.grasp.models.ggcnn:ggcnn_lite",
     "ggcnn": "mtf_grasp_app.grasp.models.ggcnn:GGCNN",
     "grconvnet": "mtf_grasp_app.grasp.models.grconvnet:GRConvNet",
-    "grconvnet-lite": "mtf_grasp_app.grasp.models.grconvnet:grconvnet_lite",
     "equivariant": "mtf_grasp_app.grasp.models.equivariant:EquivariantGraspNet",
 }
 

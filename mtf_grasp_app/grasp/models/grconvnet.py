@@ -2,8 +2,9 @@
 
 * ``"grconvnet"``: the published width, base 32 channels (~1.9 M parameters);
 * ``"grconvnet-lite"``: the same layers at a quarter of the width, base 8 channels (121,676
-  parameters), about 4x ggcnn-lite's cost per image and the most accurate network this CPU trains
-  in ten minutes (docs/pipeline.md, "Every model at the budget").
+  parameters), the CPU default: at its default 48 px input it costs what ggcnn-lite costs at 96 px
+  per image and is the most accurate network this CPU trains in ten minutes (docs/pipeline.md,
+  "Every model at the budget").
 
 Written from the published description (see docs/models.md), not from the reference code.
 """
