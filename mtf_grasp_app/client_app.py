@@ -102,7 +102,10 @@ def _inject(settings: RunSettings, robot: RobotData, message: Message, action: s
 
 
 def _poisoned(arrays: ArrayRecord) -> ArrayRecord:
-    return ArrayRecord({k: Array(np.full_like(v.numpy(), np.nan)) for k, v in arrays.items()})
+    """Every float array NaN; integer arrays (BatchNorm's counters), which cannot hold NaN, kept."""
+    values = {k: v.numpy() for k, v in arrays.items()}
+    return ArrayRecord({k: Array(np.full_like(v, np.nan) if np.issubdtype(v.dtype, np.floating) else v)
+                        for k, v in values.items()})
 
 
 def _train_metrics(robot: RobotData, update: RobotUpdate, started: float, ended: float) -> MetricRecord:
