@@ -8,6 +8,7 @@ from flwr.app import Array, ArrayRecord
 
 from strategies.aggregation import (
     aggregate_updates,
+    cast_like,
     check_update,
     effective_steps,
     fednova_aggregate,
@@ -31,6 +32,17 @@ def test_integer_arrays_are_rounded_means():
     out = weighted_average([rec(n=np.int64(2)), rec(n=np.int64(5))], [1, 1])
     n = out["n"].numpy()
     assert n.dtype == np.int64 and n.item() == 4  # rint(3.5) = 4
+
+
+def test_cast_like_restores_dtypes_and_rounds_integers():
+    # What Flower's FedAvg returns for a model with a BatchNorm counter: everything float64
+    flowers = rec(w=np.float64([0.25, -1.5]), n=np.float64(6.5), m=np.float64([2.4999, -0.6]))
+    like = rec(w=np.float32([0, 0]), n=np.int64(0), m=np.int32([0, 0]))
+    out = cast_like(flowers, like)
+    assert {k: v.numpy().dtype for k, v in out.items()} == {"w": np.float32, "n": np.int64, "m": np.int32}
+    np.testing.assert_array_equal(out["w"].numpy(), np.float32([0.25, -1.5]))
+    assert out["n"].numpy().shape == () and out["n"].numpy().item() == 6  # rint: half to even
+    np.testing.assert_array_equal(out["m"].numpy(), np.int32([2, -1]))
 
 
 def test_fednova_two_clients_by_hand():
