@@ -11,7 +11,8 @@ Usage::
 
     mtf-grasp evaluate --checkpoint outputs/central-grconvnet-lite-s0 --data-dir /tmp/synth-fresh-s7 \\
         --split all --out /tmp/ev-s0
-    python benchmarks/bench_object_kinds.py --data-dir /tmp/synth-fresh-s7 /tmp/ev-s0/per-image.csv
+    python benchmarks/bench_object_kinds.py --data-dir /tmp/synth-fresh-s7 /tmp/ev-s0/per-image.csv \\
+        --set-aside bowl cup mug
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--data-dir", type=Path, required=True,
                         help="the dataset the CSVs scored (its z.txt names each image's object)")
     parser.add_argument("--top", type=int, default=25, help="kinds to print, most failures first (default 25)")
+    parser.add_argument("--set-aside", nargs="+", default=[], metavar="KIND",
+                        help="also print these kinds' share of the images and failures, and the rest's accuracy")
     parser.add_argument("csvs", type=Path, nargs="+", help="per-image.csv files written by mtf-grasp evaluate")
     return parser.parse_args(argv)
 
@@ -67,6 +70,16 @@ def main(argv: list[str] | None = None) -> int:
         failed = images[kind] - successes[kind]
         print(f"{kind:16s} {images[kind]:6d} {100 * successes[kind] / images[kind]:6.1f}% {failed:8d} "
               f"{no_grasp[kind]:8d} {100 * failed / max(failures, 1):14.1f}%")
+    if args.set_aside:
+        unknown = sorted(set(args.set_aside) - set(images))
+        if unknown:
+            sys.exit(f"--set-aside: no image of {', '.join(unknown)} in these CSVs")
+        aside = sum(images[k] for k in args.set_aside)
+        aside_failed = aside - sum(successes[k] for k in args.set_aside)
+        rest, rest_right = total - aside, right - (aside - aside_failed)
+        print(f"set aside {', '.join(args.set_aside)}: {aside} images ({100 * aside / total:.1f} %), "
+              f"{aside_failed} failures ({100 * aside_failed / max(failures, 1):.1f} % of all); the other "
+              f"{rest} images: {100 * rest_right / max(rest, 1):.1f} % right")
     return 0
 
 
