@@ -198,7 +198,7 @@ def real_samples(size: int, count: int, augment: bool = True):
 
     settings = load_settings({"image-size": size}, check_paths=False)
     data = load_data(settings.data)
-    train_set = GraspDataset(data.train, augment=augment, seed=settings.seed)
+    train_set = GraspDataset(data.train, augment=augment, seed=settings.seed, mirror=settings.augment_mirror)
     test_set = GraspDataset(data.test, augment=False)
     items = [train_set[i] for i in range(min(count, len(train_set)))]
     return train_set, test_set, torch.stack([x for x, _ in items]), torch.stack([y for _, y in items])

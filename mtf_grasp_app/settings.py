@@ -91,6 +91,7 @@ class RunSettings:
     optimizer: str = "adam"
     momentum: float = 0.0
     augment: bool = True
+    augment_mirror: bool = False
     seed: int = 0
     device: str = "auto"
     output_dir: str = "outputs"

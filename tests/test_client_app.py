@@ -126,3 +126,13 @@ def test_robots_with_own_folders_and_no_partition_id_draw_their_own_seeds(tiny_s
     assert a.seed_id != b.seed_id  # same samples, different folders: different batches
     assert again.seed_id == a.seed_id  # the same folder, however it is spelled
     assert numbered.seed_id == 5
+
+
+def test_robots_train_on_mirrored_images_when_the_run_config_asks(tiny_synthetic):
+    from mtf_grasp_app.federation.robot import load_robot_data
+
+    for mirror in (True, False):
+        settings = load_settings({**run_config(tiny_synthetic), "augment-mirror": mirror})
+        train_set = load_robot_data(settings, {"partition-id": 0, "num-partitions": N}).train_set(settings, seed=1)
+        assert train_set.augment and train_set.mirror is mirror
+    assert not load_settings(run_config(tiny_synthetic)).augment_mirror  # the default: quarter turns only

@@ -45,7 +45,7 @@ def message_types(grid: LocalGrid) -> set[str]:
         ({"lambda-dds": -0.1}, "lambda-dds", "must be >= 0, got -0.1"),
         ({"lambda-dqs": -1.0}, "lambda-dqs", "must be >= 0, got -1.0"),
         ({"lambda-dds": 0.0, "lambda-dqs": 0.0}, "lambda-dds", "lambda-dds and lambda-dqs cannot both be 0"),
-        ({"betta": 0.5}, "betta", "unknown key; known keys: alpha, augment, batch-size"),
+        ({"betta": 0.5}, "betta", "unknown key; known keys: alpha, augment, augment-mirror, batch-size"),
         ({"num-server-rounds": "ten"}, "num-server-rounds", "expected an integer, got 'ten'"),
         ({"strategy": "fedprox"}, "strategy", "'fedprox' is not one of mtf-avg, mtf-nova, fedavg, fednova"),
         ({"min-updates": 0}, "min-updates", "must be >= 1, got 0"),

@@ -181,8 +181,8 @@ def train_central(settings: RunSettings, schedule: CentralSchedule | None = None
     ----------
     settings : RunSettings
         The run's data (``settings.data``), ``model``, ``batch_size``, ``lr``, ``optimizer``,
-        ``momentum`` (SGD's), ``augment`` and ``seed`` (which seeds the split, the weights, the shuffling and the
-        augmentation).
+        ``momentum`` (SGD's), ``augment``, ``augment_mirror`` and ``seed`` (which seeds the split, the
+        weights, the shuffling and the augmentation).
     schedule : CentralSchedule, optional
         Epochs, learning-rate schedule and zoom (default ``CentralSchedule()``).
     out : str or Path or None
@@ -195,7 +195,8 @@ def train_central(settings: RunSettings, schedule: CentralSchedule | None = None
     schedule = schedule or CentralSchedule()
     started = time.perf_counter()
     data = load_data(settings.data)
-    train_set = GraspDataset(data.train, augment=settings.augment, zoom=schedule.zoom, seed=settings.seed)
+    train_set = GraspDataset(data.train, augment=settings.augment, zoom=schedule.zoom, seed=settings.seed,
+                             mirror=settings.augment_mirror)
     test_set = GraspDataset(data.test, augment=False)
     torch.manual_seed(settings.seed)
     net = build_model(settings.model, standardise_input=settings.standardise_input)
@@ -233,7 +234,8 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
 
 #: Run-config keys the command offers as flags (the rest via --run-config).
 _SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
-                  "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction", "augment")
+                  "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction", "augment",
+                  "augment-mirror")
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

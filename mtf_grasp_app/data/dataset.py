@@ -2,10 +2,12 @@
 
 Augmentation follows the reference pipeline without its interpolation: a random multiple of 90°
 rotation is done with ``np.rot90`` (exact, no resampling) and the rectangles are rotated exactly
-about the image centre; an optional centre zoom keeps a random fraction ``z`` of the image side
-(``z < 1`` magnifies by ``1 / z``) and scales the rectangles about the centre. The inputs are
-re-centred after a zoom (depth and RGB means subtracted again) because the reference normalises
-after zooming.
+about the image centre; an optional left-right mirror (``mirror``) flips half the reads, exactly,
+which with the quarter turns gives all eight symmetries of the square (a top-down grasp scene seen
+in a mirror is another scene with the mirrored grasps); an optional centre zoom keeps a random
+fraction ``z`` of the image side (``z < 1`` magnifies by ``1 / z``) and scales the rectangles about
+the centre. The inputs are re-centred after a zoom (depth and RGB means subtracted again) because
+the reference normalises after zooming.
 
 Targets are always rendered from the (augmented) rectangles with
 :func:`mtf_grasp_app.grasp.targets.render_targets`, so input and target can never disagree.
@@ -29,7 +31,7 @@ from torch.utils.data import Dataset
 from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.grasp.targets import render_targets
 
-__all__ = ["GraspDataset", "rotate_sample", "rotate_grasps", "zoom_sample"]
+__all__ = ["GraspDataset", "mirror_grasps", "mirror_sample", "rotate_sample", "rotate_grasps", "zoom_sample"]
 
 
 def rotate_grasps(grasps: np.ndarray, quarter_turns: int, size: int) -> np.ndarray:
@@ -53,6 +55,21 @@ def rotate_sample(
     """Rotate an input ``(C, S, S)`` and its rectangles by ``quarter_turns`` × 90° counter-clockwise."""
     rotated = np.ascontiguousarray(np.rot90(sample, quarter_turns, axes=(1, 2)))
     return rotated, rotate_grasps(grasps, quarter_turns, sample.shape[-1])
+
+
+def mirror_grasps(grasps: np.ndarray, size: int) -> np.ndarray:
+    """Mirror rectangles ``(k, 4, 2)`` left-right like ``sample[..., ::-1]`` mirrors a square image.
+
+    A point ``(x, y)`` goes to ``(S - 1 - x, y)``, which negates a grasp's angle.
+    """
+    out = np.asarray(grasps, dtype=np.float32).copy()
+    out[..., 0] = float(size - 1) - out[..., 0]
+    return out
+
+
+def mirror_sample(sample: np.ndarray, grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror an input ``(C, S, S)`` and its rectangles left-right (exact, no resampling)."""
+    return np.ascontiguousarray(sample[:, :, ::-1]), mirror_grasps(grasps, sample.shape[-1])
 
 
 def _recentre(sample: np.ndarray) -> np.ndarray:
@@ -108,7 +125,11 @@ class GraspDataset(Dataset):
     indices : sequence of int or None
         Rows of ``prepared`` this dataset exposes, in order; None = all.
     augment : bool
-        Random multiple-of-90° rotation (and zoom, when ``zoom`` is given) per read.
+        Random multiple-of-90° rotation (and mirror, when ``mirror``; zoom, when ``zoom`` is given)
+        per read.
+    mirror : bool
+        Mirror left-right in half the reads, drawn after the rotation and the zoom (so the draws
+        without it are what they were before it existed). Only used when ``augment``.
     zoom : tuple of float or None
         ``(low, high)`` range of the centre-zoom fraction, e.g. ``(0.5, 1.0)`` as in the
         reference; None = no zoom. Only used when ``augment``.
@@ -123,6 +144,7 @@ class GraspDataset(Dataset):
         augment: bool = False,
         zoom: tuple[float, float] | None = None,
         seed: int = 0,
+        mirror: bool = False,
     ) -> None:
         rows = np.arange(len(prepared)) if indices is None else np.asarray(indices, dtype=np.int64)
         rows = rows.reshape(-1)
@@ -136,6 +158,7 @@ class GraspDataset(Dataset):
         self.prepared = prepared
         self.indices = rows
         self.augment = bool(augment)
+        self.mirror = bool(mirror)
         self.zoom = zoom
         self.seed = int(seed)
         self.image_size = prepared.image_size
@@ -177,6 +200,8 @@ class GraspDataset(Dataset):
             x, grasps = rotate_sample(x, grasps, int(rng.integers(4)))
             if self.zoom is not None:
                 x, grasps = zoom_sample(x, grasps, float(rng.uniform(*self.zoom)))
+            if self.mirror and rng.integers(2):
+                x, grasps = mirror_sample(x, grasps)
         return x, grasps
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -87,7 +87,8 @@ class RobotData:
 
     def train_set(self, settings: RunSettings, seed: int) -> GraspDataset:
         """The robot's training samples with augmentation seeded by ``seed``."""
-        return GraspDataset(self.data.train, list(self.train_rows), augment=settings.augment, seed=seed)
+        return GraspDataset(self.data.train, list(self.train_rows), augment=settings.augment, seed=seed,
+                            mirror=settings.augment_mirror)
 
 
 def load_robot_data(settings: RunSettings, node_config: Mapping[str, object]) -> RobotData:

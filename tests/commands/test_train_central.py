@@ -165,3 +165,14 @@ def test_sgd_momentum_reaches_the_central_training(tiny_dataset: Path):
         return result.epochs[-1]["train_loss"]
 
     assert final_loss(0.9) != final_loss(0.0)
+
+
+def test_the_mirror_augmentation_reaches_the_central_training(tiny_dataset: Path):
+    def final_loss(mirror: bool) -> float:
+        settings = load_settings({"data-dir": str(tiny_dataset), "image-size": 32, "crop-size": 64, "batch-size": 4,
+                                  "test-fraction": 0.2, "augment-mirror": mirror})
+        result = train_central(settings, CentralSchedule(epochs=2, lr_schedule="constant"))
+        assert result.config["augment-mirror"] is mirror
+        return result.epochs[-1]["train_loss"]
+
+    assert final_loss(True) != final_loss(False)

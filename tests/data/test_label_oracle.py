@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mtf_grasp_app.data.dataset import GraspDataset, rotate_grasps
+from mtf_grasp_app.data.dataset import GraspDataset, mirror_grasps, rotate_grasps
 from mtf_grasp_app.data.loading import clear_loaded, load_data
 from mtf_grasp_app.grasp.decode import decode_grasps
 from mtf_grasp_app.grasp.metric import is_grasp_success
@@ -46,6 +46,22 @@ def test_the_ceiling_holds_for_every_quarter_turn_of_the_augmentation(tiny_synth
         for turns in range(1, 4):
             rotated = rotate_grasps(truth, turns, image_size)
             assert _oracle_success(rotated, image_size) == expected, (index, turns)
+
+
+@pytest.mark.parametrize("image_size", [96, 48, 32])
+def test_mirrored_views_keep_the_ceiling(tiny_synthetic, image_size: int) -> None:
+    # Not exact per image, as quarter turns are not at 48 px: a mirrored rectangle's raster differs
+    # from the mirrored raster where its edges cross pixel centres, so near-ties between peaks flip.
+    # On the built-in set at 48 px: 861 of 885 unturned, 857-861 turned, 854-861 mirrored. That the
+    # input moves with its rectangles is pinned in tests/data/test_loading.py.
+    data = load_data(data_spec(data_dir=tiny_synthetic, image_size=image_size))
+    plain = GraspDataset(data.train)
+    truths = [plain.ground_truth(index) for index in range(len(plain))]
+    unmirrored = sum(_oracle_success(truth, image_size) for truth in truths)
+    for turns in range(4):
+        views = [mirror_grasps(rotate_grasps(truth, turns, image_size), image_size) for truth in truths]
+        mirrored = sum(_oracle_success(view, image_size) for view in views)
+        assert mirrored >= unmirrored - 0.1 * len(truths), (turns, mirrored, unmirrored)
 
 
 def _oracle_success(truth: np.ndarray, image_size: int) -> bool:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mtf_grasp_app.data import loading
-from mtf_grasp_app.data.dataset import GraspDataset, rotate_grasps, zoom_sample
+from mtf_grasp_app.data.dataset import GraspDataset, mirror_grasps, rotate_grasps, zoom_sample
 from mtf_grasp_app.data.loading import load_data
 from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.grasp.geometry import Grasp
@@ -83,6 +83,60 @@ def test_rotated_sample_target_is_rendered_from_the_rotated_rectangles():
                 assert y[1, cy, cx] == pytest.approx(math.cos(2 * theta), abs=1e-5)
                 assert y[2, cy, cx] == pytest.approx(math.sin(2 * theta), abs=1e-5)
     assert seen_turns == {0, 1, 2, 3}
+
+
+def test_mirroring_reflects_x_and_negates_the_angle():
+    for angle in (-1.5, -0.7, 0.0, 0.2, 1.4):
+        grasp = Grasp(10.0, 5.0, angle, 12.0, 4.0)
+        mirrored = Grasp.from_corners(mirror_grasps(grasp.corners()[None], S)[0])
+        assert angle_difference(mirrored.angle, -angle) < 1e-5
+        assert (mirrored.x, mirrored.y) == pytest.approx((S - 1 - 10.0, 5.0), abs=1e-5)
+        assert (mirrored.length, mirrored.width) == pytest.approx((12.0, 4.0), abs=1e-4)
+    corners = Grasp(3.3, 7.1, 0.5, 6.0, 2.0).corners()[None]
+    np.testing.assert_allclose(mirror_grasps(mirror_grasps(corners, S), S), corners, atol=1e-5)
+
+
+def test_mirrored_sample_target_is_rendered_from_the_mirrored_rectangles():
+    prepared = _marked_prepared()
+    dataset = GraspDataset(prepared, augment=True, mirror=True, seed=7)
+    seen = set()
+    for _ in range(8):
+        for i in range(len(dataset)):
+            x, y = (t.numpy() for t in dataset[i])
+            original = prepared.inputs[i]
+            views = [(k, m) for k in range(4) for m in (False, True)
+                     if np.array_equal(x, (lambda r: r[:, :, ::-1] if m else r)(np.rot90(original, k, axes=(1, 2))))]
+            assert len(views) == 1
+            k, mirrored = views[0]
+            seen.add((k, mirrored))
+            rects = rotate_grasps(dataset.ground_truth(i), k, S)
+            rects = mirror_grasps(rects, S) if mirrored else rects
+            np.testing.assert_array_equal(y, render_targets(rects, S))
+            for rect, source in zip(rects, dataset.ground_truth(i), strict=True):
+                cx, cy = np.rint(rect.mean(axis=0)).astype(int)
+                assert x[0, cy, cx] == 1.0  # the marker moved with its rectangle
+                theta = Grasp.from_corners(source).angle + k * math.pi / 2
+                theta = -theta if mirrored else theta
+                assert y[1, cy, cx] == pytest.approx(math.cos(2 * theta), abs=1e-5)
+                assert y[2, cy, cx] == pytest.approx(math.sin(2 * theta), abs=1e-5)
+    assert {m for _, m in seen} == {False, True} and {k for k, _ in seen} == {0, 1, 2, 3}
+
+
+def test_the_mirror_draw_comes_last_so_the_other_draws_are_unchanged():
+    prepared = _marked_prepared()
+    plain = GraspDataset(prepared, augment=True, zoom=(0.6, 1.0), seed=5)
+    mirroring = GraspDataset(prepared, augment=True, zoom=(0.6, 1.0), seed=5, mirror=True)
+    flips = 0
+    for _ in range(12):
+        a, b = plain[1][0].numpy(), mirroring[1][0].numpy()
+        flipped = not np.array_equal(a, b)
+        if flipped:
+            np.testing.assert_array_equal(b, a[:, :, ::-1])
+        flips += flipped
+    assert 0 < flips < 12
+    # without augment nothing is mirrored
+    still = GraspDataset(prepared, augment=False, mirror=True)
+    np.testing.assert_array_equal(still[0][0].numpy(), prepared.inputs[0])
 
 
 def test_augmentation_is_reproducible_and_varies_between_reads():
