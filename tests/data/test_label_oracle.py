@@ -50,10 +50,9 @@ def test_the_ceiling_holds_for_every_quarter_turn_of_the_augmentation(tiny_synth
 
 @pytest.mark.parametrize("image_size", [96, 48, 32])
 def test_mirrored_views_keep_the_ceiling(tiny_synthetic, image_size: int) -> None:
-    # Not exact per image, as quarter turns are not at 48 px: a mirrored rectangle's raster differs
-    # from the mirrored raster where its edges cross pixel centres, so near-ties between peaks flip.
-    # On the built-in set at 48 px: 861 of 885 unturned, 857-861 turned, 854-861 mirrored. That the
-    # input moves with its rectangles is pinned in tests/data/test_loading.py.
+    # Not exact per image: a mirrored rectangle's raster differs from the mirrored raster where its
+    # edges cross pixel centres, so near-ties between two peaks may flip. That the input moves with
+    # its rectangles is pinned in tests/data/test_loading.py.
     data = load_data(data_spec(data_dir=tiny_synthetic, image_size=image_size))
     plain = GraspDataset(data.train)
     truths = [plain.ground_truth(index) for index in range(len(plain))]

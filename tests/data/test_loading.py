@@ -103,9 +103,9 @@ def test_mirrored_sample_target_is_rendered_from_the_mirrored_rectangles():
     for _ in range(8):
         for i in range(len(dataset)):
             x, y = (t.numpy() for t in dataset[i])
-            original = prepared.inputs[i]
+            turned = [np.rot90(prepared.inputs[i], k, axes=(1, 2)) for k in range(4)]
             views = [(k, m) for k in range(4) for m in (False, True)
-                     if np.array_equal(x, (lambda r: r[:, :, ::-1] if m else r)(np.rot90(original, k, axes=(1, 2))))]
+                     if np.array_equal(x, turned[k][:, :, ::-1] if m else turned[k])]
             assert len(views) == 1
             k, mirrored = views[0]
             seen.add((k, mirrored))
