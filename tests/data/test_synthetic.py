@@ -224,6 +224,26 @@ def test_interrupted_generation_leaves_nothing(tmp_path: Path, monkeypatch: pyte
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_set_another_process_finished_meanwhile_is_used(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Two runners started on a fresh machine both generate the default set; the one that finishes
+    # second must use the first one's folder, not fail on the rename.
+    target = writer.synthetic_cache_folder(seed=0, num_images=7, root=tmp_path)
+    write_views = writer._write_views
+
+    def finished_elsewhere_meanwhile(folder: Path, views, advance):  # noqa: ANN001, ANN202
+        written = write_views(folder, views, advance)
+        monkeypatch.setattr(writer, "_write_views", write_views)  # the other process writes plainly
+        generate_synthetic(target, seed=0, class_counts=(1,) * 7, progress=False)
+        return written
+
+    monkeypatch.setattr(writer, "_write_views", finished_elsewhere_meanwhile)
+    assert writer.ensure_synthetic(seed=0, root=tmp_path, num_images=7, progress=False) == target
+    assert (target / "synthetic.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [target.name]  # this process's copy is gone
+
+
 def test_progress_bar_off_a_terminal_is_one_plain_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -175,7 +175,7 @@ def generate_synthetic(
     Raises
     ------
     FileExistsError
-        ``out`` exists and is not an empty folder.
+        ``out`` exists and is not an empty folder, or another process wrote it meanwhile.
     ValueError
         Bad ``class_counts``.
     """
@@ -196,9 +196,15 @@ def generate_synthetic(
         write_categories_csv(temp / "categories.csv", categories)
         metadata = _metadata(seed, class_counts, plan)
         (temp / "synthetic.json").write_text(json.dumps(metadata, indent=2) + "\n")
-        if out.exists():
-            out.rmdir()  # empty, checked above
-        temp.rename(out)
+        try:
+            if out.exists():
+                out.rmdir()  # empty, checked above
+            temp.rename(out)
+        except OSError as error:
+            # Another process filled ``out`` while this one wrote: its complete set stays, this one goes.
+            if out.is_dir() and any(out.iterdir()):
+                raise FileExistsError(f"{out} was written by another process meanwhile") from error
+            raise
     except BaseException:
         shutil.rmtree(temp, ignore_errors=True)
         raise
