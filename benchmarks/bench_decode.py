@@ -1,0 +1,187 @@
+"""How much of a model's accuracy is its decoding and its view: the decoding blur and the square's symmetries.
+
+For each ``model.pt`` it scores the top-1 grasp on its run's held-out split (and, with ``--data-dir``,
+on every image of another synthetic or Cornell-layout set) under several decoding blurs (the Gaussian
+σ of the quality, angle and width maps, :func:`~mtf_grasp_app.grasp.decode.smooth_maps`; the
+decoder's default is 2 / 2 / 1 px at every input size). With ``--views`` it also scores each of the
+eight symmetries of the square: the input turned and mirrored, the four output maps mapped back
+(the angle maps included) and scored against the image's own rectangles, plus the maps of the eight
+views averaged. The spread across views is how far one split's figure moves with the same model and
+the same images; their mean is what the model knows.
+
+Before scoring it checks the view mapping on the first image's own target maps: rendered from the
+turned and mirrored rectangles and mapped back, their angles must equal the original's.
+
+Usage::
+
+    python benchmarks/bench_decode.py --checkpoint outputs/central-gl-48-s0 outputs/central-gl-48-s1 \
+        [--data-dir DIR] [--blurs 2,2,1 1,2,1 0,0,1] [--views]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
+
+from mtf_grasp_app.commands.evaluate import recorded_held_out  # noqa: E402
+from mtf_grasp_app.data.dataset import GraspDataset, mirror_sample, rotate_sample  # noqa: E402
+from mtf_grasp_app.data.loading import load_data  # noqa: E402
+from mtf_grasp_app.grasp.checkpoint import load_model  # noqa: E402
+from mtf_grasp_app.grasp.decode import decode_grasps  # noqa: E402
+from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
+from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
+from mtf_grasp_app.settings import load_settings  # noqa: E402
+
+#: The decoder's own σ (quality, angle, width), listed first.
+DEFAULT_BLUR = (2.0, 2.0, 1.0)
+#: The eight symmetries of the square: (quarter turns, mirrored).
+VIEWS = [(turns, mirrored) for mirrored in (False, True) for turns in range(4)]
+
+
+def parse_blur(text: str) -> tuple[float, float, float]:
+    try:
+        quality, angle, width = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a blur is three σ 'QUALITY,ANGLE,WIDTH', got {text!r}") from None
+    if min(quality, angle, width) < 0:
+        raise argparse.ArgumentTypeError(f"σ must be >= 0, got {text!r}")
+    return quality, angle, width
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", type=Path, nargs="+", required=True, help="model.pt files or run folders")
+    parser.add_argument("--data-dir", type=Path, help="also score every image of this Cornell-layout set")
+    parser.add_argument("--blurs", type=parse_blur, nargs="+",
+                        default=[DEFAULT_BLUR, (1.0, 2.0, 1.0), (1.0, 1.0, 1.0), (0.5, 0.5, 0.5), (0.0, 0.0, 1.0)],
+                        help="decoding σ triples QUALITY,ANGLE,WIDTH (default: 2,2,1 1,2,1 1,1,1 0.5,0.5,0.5 0,0,1)")
+    parser.add_argument("--views", action="store_true", help="also score the eight symmetries of the square")
+    return parser.parse_args(argv)
+
+
+def map_back(maps: np.ndarray, turns: int, mirrored: bool) -> np.ndarray:
+    """Output maps of a view (input turned ``turns`` × 90°, then mirrored) in the original image's frame.
+
+    A mirror negates the angle (sin 2θ changes sign); a quarter turn adds 90° (cos 2θ and sin 2θ change sign).
+    """
+    out = np.array(maps, dtype=np.float32, copy=True)
+    if mirrored:
+        out = out[:, :, ::-1].copy()
+        out[2] *= -1.0
+    out = np.rot90(out, -turns, axes=(1, 2)).copy()
+    if turns % 2:
+        out[1:3] *= -1.0
+    return out
+
+
+def view_input(sample: np.ndarray, grasps: np.ndarray, turns: int, mirrored: bool) -> tuple[np.ndarray, np.ndarray]:
+    turned, turned_grasps = rotate_sample(sample, grasps, turns)
+    return mirror_sample(turned, turned_grasps) if mirrored else (turned, turned_grasps)
+
+
+def check_view_mapping(dataset: GraspDataset, images: int = 10) -> None:
+    """The mapping back is right: the views' own targets, mapped back, carry the original's angles.
+
+    Rasterising a turned polygon may differ from turning its raster on edge pixels, and where two
+    rectangles overlap such a pixel can change hands, so a few pixels may disagree; a wrong mapping
+    disagrees almost everywhere.
+    """
+    agree = total = 0
+    for index in range(min(images, len(dataset))):
+        sample, grasps = dataset.sample(index)
+        size = sample.shape[-1]
+        original = render_targets(grasps, size)
+        for turns, mirrored in VIEWS:
+            back = map_back(render_targets(view_input(sample, grasps, turns, mirrored)[1], size), turns, mirrored)
+            both = (back[0] > 0) & (original[0] > 0)
+            agree += int(np.isclose(back[1:3, both], original[1:3, both], atol=1e-5).all(axis=0).sum())
+            total += int(both.sum())
+    if total == 0 or agree < 0.95 * total:
+        raise AssertionError(f"the views map back wrongly: {agree} of {total} target pixels keep their angle")
+
+
+@torch.no_grad()
+def view_maps(model: torch.nn.Module, dataset: GraspDataset, views: list[tuple[int, bool]]) -> np.ndarray:
+    """``(views, images, 4, S, S)``: each view's output maps, mapped back to the image's frame."""
+    out = []
+    for turns, mirrored in views:
+        per_image = []
+        for index in range(len(dataset)):
+            sample, grasps = dataset.sample(index)
+            viewed = np.ascontiguousarray(view_input(sample, grasps, turns, mirrored)[0])
+            per_image.append(map_back(model(torch.from_numpy(viewed)[None])[0].numpy(), turns, mirrored))
+        out.append(per_image)
+    return np.asarray(out, dtype=np.float32)
+
+
+def accuracy(maps: np.ndarray, dataset: GraspDataset, blur: tuple[float, float, float]) -> float:
+    quality, angle, width = blur
+    successes = 0
+    for index, image_maps in enumerate(maps):
+        grasps = decode_grasps(image_maps, quality_sigma=quality, angle_sigma=angle, width_sigma=width)
+        successes += bool(grasps) and is_grasp_success(grasps[0], dataset.ground_truth(index))
+    return 100.0 * successes / len(maps)
+
+
+class _AllImages:
+    """The images of several GraspDatasets as one, with ``sample`` and ``ground_truth``."""
+
+    def __init__(self, parts: list[GraspDataset]) -> None:
+        self._rows = [(part, index) for part in parts for index in range(len(part))]
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def sample(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        part, row = self._rows[index]
+        return part.sample(row)
+
+    def ground_truth(self, index: int) -> np.ndarray:
+        part, row = self._rows[index]
+        return part.ground_truth(row)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    table: dict[tuple[str, tuple[float, float, float]], list[float]] = {}
+    for checkpoint in args.checkpoint:
+        model, meta = load_model(checkpoint)
+        held_out = dataclasses.replace(load_settings(recorded_held_out(meta)).data, image_size=int(meta["image_size"]))
+        sets = {"held-out": _AllImages([GraspDataset(load_data(held_out).test)])}
+        if args.data_dir is not None:
+            other = load_data(dataclasses.replace(held_out, data_dir=str(args.data_dir)))
+            sets[args.data_dir.name] = _AllImages([GraspDataset(other.train), GraspDataset(other.test)])
+        check_view_mapping(GraspDataset(load_data(held_out).test))
+        print(f"{checkpoint}: {meta['model']}, {meta['image_size']} px")
+        for name, dataset in sets.items():
+            maps = view_maps(model, dataset, VIEWS if args.views else VIEWS[:1])
+            for blur in args.blurs:
+                figure = accuracy(maps[0], dataset, blur)
+                table.setdefault((name, blur), []).append(figure)
+                print(f"  {name:>14} ({len(dataset)} images), blur {blur[0]:g} / {blur[1]:g} / {blur[2]:g}: "
+                      f"{figure:5.1f} %")
+            if args.views:
+                per_view = [accuracy(view, dataset, DEFAULT_BLUR) for view in maps]
+                shown = ", ".join(f"{'m' if mirrored else ''}{90 * turns}° {figure:.1f}"
+                                  for (turns, mirrored), figure in zip(VIEWS, per_view, strict=True))
+                averaged = accuracy(maps.mean(axis=0), dataset, DEFAULT_BLUR)
+                print(f"  {name:>14} views (default blur): {shown}; min {min(per_view):.1f}, max {max(per_view):.1f}, "
+                      f"mean {statistics.fmean(per_view):.1f} %; maps of the 8 averaged: {averaged:.1f} %")
+    print("mean over the checkpoints:")
+    for (name, blur), figures in table.items():
+        print(f"  {name:>14}, blur {blur[0]:g} / {blur[1]:g} / {blur[2]:g}: {statistics.fmean(figures):5.1f} % "
+              f"({' / '.join(f'{f:.1f}' for f in figures)})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
