@@ -156,11 +156,12 @@ def main(argv: list[str] | None = None) -> int:
     for checkpoint in args.checkpoint:
         model, meta = load_model(checkpoint)
         held_out = dataclasses.replace(load_settings(recorded_held_out(meta)).data, image_size=int(meta["image_size"]))
-        sets = {"held-out": _AllImages([GraspDataset(load_data(held_out).test)])}
+        held_out_set = GraspDataset(load_data(held_out).test)
+        check_view_mapping(held_out_set)
+        sets = {"held-out": _AllImages([held_out_set])}
         if args.data_dir is not None:
             other = load_data(dataclasses.replace(held_out, data_dir=str(args.data_dir)))
             sets[args.data_dir.name] = _AllImages([GraspDataset(other.train), GraspDataset(other.test)])
-        check_view_mapping(GraspDataset(load_data(held_out).test))
         print(f"{checkpoint}: {meta['model']}, {meta['image_size']} px")
         for name, dataset in sets.items():
             maps = view_maps(model, dataset, VIEWS if args.views else VIEWS[:1])
