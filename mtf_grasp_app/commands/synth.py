@@ -8,7 +8,9 @@ from pathlib import Path
 
 from mtf_grasp_app.data.categories import PAPER_CLASSES, class_count_table
 from mtf_grasp_app.data.synthetic import (
+    DEFAULT_GENERATOR_VERSION,
     DEFAULT_IMAGES,
+    GENERATOR_VERSIONS,
     MAX_IMAGES,
     class_counts_for_images,
     ensure_synthetic,
@@ -33,6 +35,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                            "'synthetic-images' of the same size reads")
     size.add_argument("--scale", type=float, default=None,
                       help="multiply every class count instead (at least 2 per class; needs --out)")
+    parser.add_argument("--generator-version", type=int, choices=GENERATOR_VERSIONS,
+                        default=DEFAULT_GENERATOR_VERSION,
+                        help=f"label version (default {DEFAULT_GENERATOR_VERSION}); 2: the same images with "
+                             "every round rim labelled all around (docs/pipeline.md)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -51,11 +57,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     what = "wrote {n} images to {out}"
     if args.out is not None:
-        out = generate_synthetic(args.out, seed=args.seed, class_counts=counts, progress=not args.quiet)
+        out = generate_synthetic(args.out, seed=args.seed, class_counts=counts, progress=not args.quiet,
+                                 version=args.generator_version)
     else:
-        if (synthetic_cache_folder(args.seed, sum(counts)) / "synthetic.json").is_file():
+        cached = synthetic_cache_folder(args.seed, sum(counts), version=args.generator_version)
+        if (cached / "synthetic.json").is_file():
             what = "{n} images already in the cache at {out}"
-        out = ensure_synthetic(seed=args.seed, num_images=sum(counts), progress=not args.quiet)
+        out = ensure_synthetic(seed=args.seed, num_images=sum(counts), progress=not args.quiet,
+                               version=args.generator_version)
     elapsed = time.monotonic() - started
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(what.format(n=sum(counts), out=out) + f" ({size / 1e6:.1f} MB, {elapsed:.1f} s)")

@@ -39,6 +39,7 @@ number of images (7 to 9 900) over the classes in the same proportions, and
 
 from mtf_grasp_app.data.synthetic.objects import MAX_OPENING
 from mtf_grasp_app.data.synthetic.scene import (
+    GENERATOR_VERSIONS,
     IMAGE_SHAPE,
     MAX_IMAGES,
     SyntheticView,
@@ -47,16 +48,17 @@ from mtf_grasp_app.data.synthetic.scene import (
     scaled_class_counts,
 )
 from mtf_grasp_app.data.synthetic.writer import (
+    DEFAULT_GENERATOR_VERSION,
     DEFAULT_IMAGES,
-    GENERATOR_VERSION,
     ensure_synthetic,
     generate_synthetic,
     synthetic_cache_folder,
 )
 
 __all__ = [
+    "DEFAULT_GENERATOR_VERSION",
     "DEFAULT_IMAGES",
-    "GENERATOR_VERSION",
+    "GENERATOR_VERSIONS",
     "IMAGE_SHAPE",
     "MAX_IMAGES",
     "MAX_OPENING",

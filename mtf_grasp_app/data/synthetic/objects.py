@@ -29,6 +29,7 @@ __all__ = [
     "GraspSpec",
     "ObjectModel",
     "Part",
+    "RimArc",
     "build_object",
     "pick",
 ]
@@ -135,13 +136,36 @@ class Part:
 
 
 @dataclass(frozen=True)
+class RimArc:
+    """The arc of a circular rim along which a grasp across the rim is equally good everywhere.
+
+    A grasp closing radially across the wall at rim angle ``psi`` sits at ``centre + r (cos psi,
+    -sin psi)`` and closes at angle ``psi``; turned about ``centre`` it is still one, as long as
+    ``psi`` stays in ``[low, high]`` (radians; the full circle, or the arc away from a handle).
+    """
+
+    centre: tuple[float, float]
+    low: float
+    high: float
+
+    def contains(self, psi: float) -> bool:
+        """Whether rim angle ``psi`` (any turn) lies on the arc."""
+        return (psi - self.low) % (2 * math.pi) <= self.high - self.low + 1e-9
+
+
+@dataclass(frozen=True)
 class GraspSpec:
-    """A grasp candidate before measurement: a point on ``part``, a closing direction, a jaw."""
+    """A grasp candidate before measurement: a point on ``part``, a closing direction, a jaw.
+
+    ``rim`` is set on the grasps across a circular rim (bowls, mugs, pans): the image cannot tell
+    one point of such a rim from another, so generator version 2 labels the whole arc.
+    """
 
     part: int
     point: tuple[float, float]
     angle: float
     jaw: float
+    rim: RimArc | None = None
 
 
 @dataclass
@@ -153,6 +177,7 @@ class ObjectModel:
     parts: list[Part]
     specs: list[GraspSpec]
     grasps: list[Grasp] = field(default_factory=list)  # measured positives, local frame
+    rims: list[RimArc | None] = field(default_factory=list)  # each grasp's spec's rim
     scale: float = 1.0  # image pixels per local unit, before each view's small change
 
     def radius(self) -> float:
@@ -198,6 +223,7 @@ def _measure_grasps(model: ObjectModel, rng: np.random.Generator) -> None:
         x = spec.point[0] + mid * math.cos(spec.angle)
         y = spec.point[1] - mid * math.sin(spec.angle)
         model.grasps.append(Grasp(x, y, spec.angle, opening, spec.jaw))
+        model.rims.append(spec.rim)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -250,8 +276,14 @@ def _across_specs(
 def _radial_specs(
     index: int, part: Part, n: int, jaw: float, rng: np.random.Generator, radius_fraction: float
 ) -> list[GraspSpec]:
-    """Grasps closing radially across a round part's rim (or through its centre when 0)."""
+    """Grasps closing radially across a round part's rim (or through its centre when 0).
+
+    On a circular part's rim they carry a full-circle :class:`RimArc` (an elliptical one, such as
+    a scissors loop, is not the same all around).
+    """
     specs = []
+    circular_rim = radius_fraction and part.half[0] == part.half[1] and part.angle == 0.0
+    rim = RimArc(part.centre, 0.0, 2 * math.pi) if circular_rim else None
     start = rng.uniform(0.0, math.pi)
     for i in range(n):
         psi = start + i * (2 * math.pi if radius_fraction else math.pi) / n
@@ -259,7 +291,7 @@ def _radial_specs(
         ry = -radius_fraction * part.half[1] * math.sin(psi)
         c, s = math.cos(part.angle), math.sin(part.angle)
         point = (part.centre[0] + rx * c + ry * s, part.centre[1] - rx * s + ry * c)
-        specs.append(GraspSpec(index, point, psi + part.angle, jaw * rng.uniform(0.8, 1.2)))
+        specs.append(GraspSpec(index, point, psi + part.angle, jaw * rng.uniform(0.8, 1.2), rim))
     return specs
 
 
@@ -496,7 +528,8 @@ def _mug(rng: np.random.Generator) -> _Shape:
     handle = Part("ring", (radius + 10, 0), (16, 20), 0.0, height * 0.8, colour, inner=0.5)
     psis = rng.uniform(0.6, 2 * math.pi - 0.6, int(rng.integers(3, 6)))  # away from the handle
     r_mid = radius - wall / 2
-    specs = [GraspSpec(0, (r_mid * math.cos(p), -r_mid * math.sin(p)), p, 16) for p in psis]
+    rim = RimArc((0.0, 0.0), 0.6, 2 * math.pi - 0.6)
+    specs = [GraspSpec(0, (r_mid * math.cos(p), -r_mid * math.sin(p)), p, 16, rim) for p in psis]
     specs += [GraspSpec(1, (radius + 10 + 16 * 0.75, 0), 0.0, 14),
               GraspSpec(1, (radius + 10, -20 * 0.75), math.pi / 2, 12),
               GraspSpec(1, (radius + 10, 20 * 0.75), math.pi / 2, 12)]
@@ -515,7 +548,8 @@ def _pan(rng: np.random.Generator) -> _Shape:
     specs = _across_specs(1, handle, rng.uniform(-0.6, 0.85, int(rng.integers(4, 8))), 20, rng)
     psis = rng.uniform(0.8, 2 * math.pi - 0.8, 2)
     r_mid = radius * 0.95
-    specs += [GraspSpec(0, (r_mid * math.cos(p), -r_mid * math.sin(p)), p, 18) for p in psis]
+    rim = RimArc((0.0, 0.0), 0.8, 2 * math.pi - 0.8)
+    specs += [GraspSpec(0, (r_mid * math.cos(p), -r_mid * math.sin(p)), p, 18, rim) for p in psis]
     return _Shape(name, pick(rng, ("pan", "frying_pan")), [pan, handle], specs)
 
 
@@ -731,5 +765,6 @@ def build_object(category: str, rng: np.random.Generator) -> ObjectModel:
             if len(model.grasps) > 14:
                 keep = np.sort(rng.choice(len(model.grasps), size=14, replace=False))
                 model.grasps = [model.grasps[i] for i in keep]
+                model.rims = [model.rims[i] for i in keep]
             return model
     raise RuntimeError(f"could not build a graspable {category} object")  # pragma: no cover

@@ -26,15 +26,18 @@ from mtf_grasp_app.data.synthetic.objects import (
     OPENING_JITTER,
     VIEW_SCALE,
     ObjectModel,
+    RimArc,
     build_object,
     pick,
 )
 from mtf_grasp_app.grasp.geometry import Grasp
 
 __all__ = [
+    "GENERATOR_VERSIONS",
     "IMAGE_SHAPE",
     "MAX_IMAGES",
     "SyntheticView",
+    "check_generator_version",
     "iter_synthetic_views",
     "plan_objects",
     "render_view",
@@ -44,6 +47,16 @@ __all__ = [
 
 #: (rows, columns) of every image, as Cornell's.
 IMAGE_SHAPE = (480, 640)
+
+#: Versions of the generated labels: 1, the grids' data (sessions 1-13); 2, the same images with
+#: every round rim labelled all around (:func:`_rim_copies`; docs/pipeline.md, "Generator version 2").
+GENERATOR_VERSIONS = (1, 2)
+
+
+def check_generator_version(version: int) -> None:
+    """Raise ValueError unless ``version`` is one of :data:`GENERATOR_VERSIONS`."""
+    if version not in GENERATOR_VERSIONS:
+        raise ValueError(f"synthetic generator version must be one of {GENERATOR_VERSIONS}, got {version!r}")
 
 _FIRST_IMAGE_ID = 100  # Cornell's ids start at 0100
 #: Most images one dataset holds: Cornell's ids are four digits (0100..9999).
@@ -198,9 +211,13 @@ def plan_objects(seed: int, class_counts: Sequence[int]) -> list[tuple[str, int]
 
 
 def iter_synthetic_views(
-    seed: int = 0, class_counts: Sequence[int] = PAPER_CLASS_COUNTS
+    seed: int = 0, class_counts: Sequence[int] = PAPER_CLASS_COUNTS, version: int = 1
 ) -> Iterator[SyntheticView]:
-    """Generate the dataset's views in order, in memory (what ``generate_synthetic`` writes)."""
+    """Generate the dataset's views in order, in memory (what ``generate_synthetic`` writes).
+
+    ``version``: the generator's, one of :data:`GENERATOR_VERSIONS` (see :func:`render_view`).
+    """
+    check_generator_version(version)
     textures: dict[int, np.ndarray] = {}
     image_id = _FIRST_IMAGE_ID
     for object_id, (category, n_views) in enumerate(plan_objects(seed, class_counts)):
@@ -210,7 +227,7 @@ def iter_synthetic_views(
         if background_id not in textures:
             textures[background_id] = _table_texture(seed, background_id)
         for _ in range(n_views):
-            rgb, depth, mask, pos, neg = render_view(model, rng, textures[background_id])
+            rgb, depth, mask, pos, neg = render_view(model, rng, textures[background_id], version)
             yield SyntheticView(rgb, depth, mask, pos, neg, image_id, object_id, category,
                                 model.description, background_id)
             image_id += 1
@@ -311,11 +328,15 @@ class _Pose:
 
 def _view_grasps(
     model: ObjectModel, rng: np.random.Generator
-) -> tuple[list[Grasp], list[Grasp]]:
-    """Positives (a subset of the object's, jittered) and negatives, in the local frame."""
+) -> tuple[list[Grasp], list[Grasp], list[Grasp]]:
+    """Positives (a subset of the object's, jittered), negatives, and the positives' rim copies.
+
+    All in the local frame. The rim copies (:func:`_rim_copies`) draw nothing from ``rng``.
+    """
     pool = len(model.grasps)
     n_pos = int(rng.integers(max(3, pool // 2), min(10, pool) + 1))
-    chosen = [model.grasps[i] for i in np.sort(rng.choice(len(model.grasps), size=n_pos, replace=False))]
+    chosen_indices = np.sort(rng.choice(len(model.grasps), size=n_pos, replace=False))
+    chosen = [model.grasps[i] for i in chosen_indices]
     positives = []
     for g in chosen:
         # Annotators place rectangles a little differently every time.
@@ -344,7 +365,36 @@ def _view_grasps(
                 distance * math.cos(direction), -distance * math.sin(direction),
                 rng.uniform(-math.pi / 2, math.pi / 2), rng.uniform(30, 70), rng.uniform(14, 28),
             ))
-    return positives, negatives
+    rims = [model.rims[i] for i in chosen_indices]
+    return positives, negatives, _rim_copies(positives, rims)
+
+
+def _rim_copies(positives: list[Grasp], rims: list[RimArc | None]) -> list[Grasp]:
+    """Each labelled rim's first positive turned about the rim's centre, all along its arc.
+
+    A round rim looks the same at every rim angle, so a grasp across it at one angle is a grasp at
+    every other (on the arc away from a handle): the copies are spaced half a jaw apart, so that
+    wherever a model puts its grasp on the rim, a label lies within a quarter jaw of it. They keep
+    the positive's annotation jitter and its distance from the centre, which bounds every corner
+    as the positive's own does (:func:`_choose_pose` needs only the positives).
+    """
+    copies: list[Grasp] = []
+    seen: set[RimArc] = set()
+    for g, rim in zip(positives, rims, strict=True):
+        if rim is None or rim in seen:
+            continue
+        seen.add(rim)
+        cx, cy = rim.centre
+        radius = math.hypot(g.x - cx, g.y - cy)
+        psi0 = math.atan2(-(g.y - cy), g.x - cx)
+        count = math.ceil(2 * math.pi * radius / (0.5 * g.width))
+        for k in range(1, count):
+            turn = 2 * math.pi * k / count
+            if rim.contains(psi0 + turn):
+                psi = psi0 + turn
+                copies.append(Grasp(cx + radius * math.cos(psi), cy - radius * math.sin(psi),
+                                    g.angle + turn, g.length, g.width))
+    return copies
 
 
 def _choose_pose(model: ObjectModel, grasps: list[Grasp], rng: np.random.Generator) -> _Pose:
@@ -563,8 +613,12 @@ def render_view(
     model: ObjectModel,
     rng: np.random.Generator,
     texture: np.ndarray,
+    version: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Render one view of ``model`` on a table of colour ``texture``.
+
+    ``version`` is the generator's (:data:`GENERATOR_VERSIONS`): 2 adds the rim copies of
+    :func:`_rim_copies` to the positives; the images and every other rectangle are version 1's.
 
     Returns
     -------
@@ -572,8 +626,11 @@ def render_view(
         ``rgb`` ``(480, 640, 3)`` uint8, ``depth`` ``(480, 640)`` float32 metres, the object's
         ``mask`` ``(480, 640)`` bool, and the positive and negative rectangles ``(N, 4, 2)``.
     """
-    positives, negatives = _view_grasps(model, rng)
+    positives, negatives, rim_copies = _view_grasps(model, rng)
     pose = _choose_pose(model, positives + negatives, rng)
+    if version >= 2:
+        # after the pose: version 2 draws exactly what version 1 drew, so the images are the same
+        positives = positives + rim_copies
     footprint = _footprint(model, pose)
     depth = _depth_image(footprint, rng)
     mask = np.zeros(IMAGE_SHAPE, dtype=bool)
