@@ -23,14 +23,15 @@ Scene model (``docs/data.md`` has the figures)
 * Positive rectangles follow from the geometry: the closing axis crosses a graspable part (a
   handle, a rim, a body narrower than the gripper), the opening is the part's measured chord
   times 1.15-1.35 plus a few pixels; 3-10 per image, drawn from 6-14 per object, with a little
-  annotation jitter. Negatives: a positive turned 90 degrees with too small an opening, turned
+  annotation jitter (generator version 2 adds each labelled round rim's grasps all around it:
+  :func:`~.scene.render_view`). Negatives: a positive turned 90 degrees with too small an opening, turned
   35-55 degrees, or moved off the object.
 * Depth noise (Gaussian, 0.25 mm) and quantisation to 2^-10 m (0.98 mm), colour sensor noise.
 
 Files: ``NN/pcdXXXXr.png`` (640x480 RGB), ``NN/pcdXXXXd.tiff`` (480x640 float32 metres, LZW with
 the floating-point predictor), ``NN/pcdXXXXcpos.txt`` / ``cneg.txt`` (Cornell's CRLF text),
 ``z.txt`` (one line per rectangle: image id, object id, description, background id),
-``categories.csv`` and ``synthetic.json`` (seed, version, class counts).
+``categories.csv`` and ``synthetic.json`` (seed, generator version, class counts).
 
 Sizes: the default set is the paper's 885 images; :func:`class_counts_for_images` splits any
 number of images (7 to 9 900) over the classes in the same proportions, and

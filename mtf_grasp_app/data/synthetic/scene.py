@@ -48,8 +48,8 @@ __all__ = [
 #: (rows, columns) of every image, as Cornell's.
 IMAGE_SHAPE = (480, 640)
 
-#: Versions of the generated labels: 1, the grids' data (sessions 1-13); 2, the same images with
-#: every round rim labelled all around (:func:`_rim_copies`; docs/pipeline.md, "Generator version 2").
+#: Versions of the generated labels: 1, the default (every run's built-in set); 2, the same images
+#: with every round rim labelled all around (:func:`_rim_copies`; docs/pipeline.md, "Generator version 2").
 GENERATOR_VERSIONS = (1, 2)
 
 
