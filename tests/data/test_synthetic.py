@@ -125,7 +125,7 @@ def test_same_seed_same_bytes(tmp_path: Path, small_dataset: Path) -> None:
 
 # Measured with the generator as it was before its split into objects/scene/writer (commit
 # ccc10ec, data/synthetic.py), seed 0, one image per class. A change of either value changes the
-# dataset that every default run trains on: bump GENERATOR_VERSION (the cache folder's name) and
+# dataset that every default run trains on: add a generator version (GENERATOR_VERSIONS, the cache folder's name) and
 # measure them again.
 SEVEN_VIEWS_SHA256 = "125a9be75929165a5c4359f10b25bf4c4e5daba30ad227af4dc73708f245fec0"
 SEVEN_FILES_SHA256 = "33e1e5981e19ad740d8b70b77dea8ea6070402a33d89a93b9c6af43ae4378d22"

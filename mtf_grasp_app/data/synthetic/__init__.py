@@ -40,6 +40,7 @@ number of images (7 to 9 900) over the classes in the same proportions, and
 
 from mtf_grasp_app.data.synthetic.objects import MAX_OPENING
 from mtf_grasp_app.data.synthetic.scene import (
+    DEFAULT_GENERATOR_VERSION,
     GENERATOR_VERSIONS,
     IMAGE_SHAPE,
     MAX_IMAGES,
@@ -49,7 +50,6 @@ from mtf_grasp_app.data.synthetic.scene import (
     scaled_class_counts,
 )
 from mtf_grasp_app.data.synthetic.writer import (
-    DEFAULT_GENERATOR_VERSION,
     DEFAULT_IMAGES,
     ensure_synthetic,
     generate_synthetic,

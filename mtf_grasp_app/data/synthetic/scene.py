@@ -33,6 +33,7 @@ from mtf_grasp_app.data.synthetic.objects import (
 from mtf_grasp_app.grasp.geometry import Grasp
 
 __all__ = [
+    "DEFAULT_GENERATOR_VERSION",
     "GENERATOR_VERSIONS",
     "IMAGE_SHAPE",
     "MAX_IMAGES",
@@ -51,6 +52,9 @@ IMAGE_SHAPE = (480, 640)
 #: Versions of the generated labels: 1, the default (every run's built-in set); 2, the same images
 #: with every round rim labelled all around (:func:`_rim_copies`; docs/pipeline.md, "Generator version 2").
 GENERATOR_VERSIONS = (1, 2)
+#: The version a set is generated with unless one is named; a new version whenever the generated
+#: bytes change, part of the cache folder's name and of ``synthetic.json``.
+DEFAULT_GENERATOR_VERSION = 1
 
 
 def check_generator_version(version: int) -> None:
@@ -211,7 +215,8 @@ def plan_objects(seed: int, class_counts: Sequence[int]) -> list[tuple[str, int]
 
 
 def iter_synthetic_views(
-    seed: int = 0, class_counts: Sequence[int] = PAPER_CLASS_COUNTS, version: int = 1
+    seed: int = 0, class_counts: Sequence[int] = PAPER_CLASS_COUNTS,
+    version: int = DEFAULT_GENERATOR_VERSION,
 ) -> Iterator[SyntheticView]:
     """Generate the dataset's views in order, in memory (what ``generate_synthetic`` writes).
 
@@ -613,7 +618,7 @@ def render_view(
     model: ObjectModel,
     rng: np.random.Generator,
     texture: np.ndarray,
-    version: int = 1,
+    version: int = DEFAULT_GENERATOR_VERSION,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Render one view of ``model`` on a table of colour ``texture``.
 
