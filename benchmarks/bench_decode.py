@@ -1,9 +1,11 @@
-"""How much of a model's accuracy is its decoding and its view: the decoding blur and the square's symmetries.
+"""How much of a model's accuracy is its decoding and its view: the blur and threshold, the square's symmetries.
 
 For each ``model.pt`` it scores the top-1 grasp on its run's held-out split (and, with ``--data-dir``,
 on every image of another synthetic or Cornell-layout set) under several decoding blurs (the Gaussian
 σ of the quality, angle and width maps, :func:`~mtf_grasp_app.grasp.decode.smooth_maps`; the
-decoder's default is 2 / 2 / 1 px at every input size). With ``--views`` it also scores each of the
+decoder's default is 2 / 2 / 1 px at every input size) and, with ``--thresholds``, under other quality
+thresholds below which a peak is no grasp (the decoder's default 0.2; an image without a peak above it
+counts as a failure). With ``--views`` it also scores each of the
 eight symmetries of the square: the input turned and mirrored, the four output maps mapped back
 (the angle maps included) and scored against the image's own rectangles, plus the maps of the eight
 views averaged. The spread across views is how far one split's figure moves with the same model and
@@ -15,7 +17,7 @@ turned and mirrored rectangles and mapped back, their angles must equal the orig
 Usage::
 
     python benchmarks/bench_decode.py --checkpoint outputs/central-gl-48-s0 outputs/central-gl-48-s1 \
-        [--data-dir DIR] [--blurs 2,2,1 1,2,1 0,0,1] [--views]
+        [--data-dir DIR] [--blurs 2,2,1 1,2,1 0,0,1] [--thresholds 0.1 0] [--views]
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ from mtf_grasp_app.settings import load_settings  # noqa: E402
 
 #: The decoder's own σ (quality, angle, width), listed first.
 DEFAULT_BLUR = (2.0, 2.0, 1.0)
+#: The decoder's own quality threshold.
+DEFAULT_THRESHOLD = 0.2
 #: The eight symmetries of the square: (quarter turns, mirrored).
 VIEWS = [(turns, mirrored) for mirrored in (False, True) for turns in range(4)]
 
@@ -63,8 +67,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--blurs", type=parse_blur, nargs="+",
                         default=[DEFAULT_BLUR, (1.0, 2.0, 1.0), (1.0, 1.0, 1.0), (0.5, 0.5, 0.5), (0.0, 0.0, 1.0)],
                         help="decoding σ triples QUALITY,ANGLE,WIDTH (default: 2,2,1 1,2,1 1,1,1 0.5,0.5,0.5 0,0,1)")
+    parser.add_argument("--thresholds", type=float, nargs="*", default=[],
+                        help=f"also these quality thresholds, at the default blur (the decoder's: {DEFAULT_THRESHOLD})")
     parser.add_argument("--views", action="store_true", help="also score the eight symmetries of the square")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if any(not 0 <= t < 1 for t in args.thresholds):
+        parser.error(f"--thresholds must lie in [0, 1), got {args.thresholds}")
+    return args
 
 
 def map_back(maps: np.ndarray, turns: int, mirrored: bool) -> np.ndarray:
@@ -122,13 +131,21 @@ def view_maps(model: torch.nn.Module, dataset: GraspDataset, views: list[tuple[i
     return np.asarray(out, dtype=np.float32)
 
 
-def accuracy(maps: np.ndarray, dataset: GraspDataset, blur: tuple[float, float, float]) -> float:
+def accuracy(maps: np.ndarray, dataset: GraspDataset, blur: tuple[float, float, float],
+             threshold: float = DEFAULT_THRESHOLD) -> float:
     quality, angle, width = blur
     successes = 0
     for index, image_maps in enumerate(maps):
-        grasps = decode_grasps(image_maps, quality_sigma=quality, angle_sigma=angle, width_sigma=width)
+        grasps = decode_grasps(image_maps, quality_sigma=quality, angle_sigma=angle, width_sigma=width,
+                               threshold=threshold)
         successes += bool(grasps) and is_grasp_success(grasps[0], dataset.ground_truth(index))
     return 100.0 * successes / len(maps)
+
+
+def describe(blur: tuple[float, float, float], threshold: float) -> str:
+    """How a decoding is printed: its blur, and its threshold where it is not the decoder's."""
+    text = f"blur {blur[0]:g} / {blur[1]:g} / {blur[2]:g}"
+    return text if threshold == DEFAULT_THRESHOLD else f"{text}, threshold {threshold:g}"
 
 
 class _AllImages:
@@ -152,7 +169,9 @@ class _AllImages:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)
-    table: dict[tuple[str, tuple[float, float, float]], list[float]] = {}
+    decodings = [(blur, DEFAULT_THRESHOLD) for blur in args.blurs]
+    decodings += [(DEFAULT_BLUR, threshold) for threshold in args.thresholds if threshold != DEFAULT_THRESHOLD]
+    table: dict[tuple[str, tuple[float, float, float], float], list[float]] = {}
     for checkpoint in args.checkpoint:
         model, meta = load_model(checkpoint)
         held_out = dataclasses.replace(load_settings(recorded_held_out(meta)).data, image_size=int(meta["image_size"]))
@@ -165,11 +184,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{checkpoint}: {meta['model']}, {meta['image_size']} px")
         for name, dataset in sets.items():
             maps = view_maps(model, dataset, VIEWS if args.views else VIEWS[:1])
-            for blur in args.blurs:
-                figure = accuracy(maps[0], dataset, blur)
-                table.setdefault((name, blur), []).append(figure)
-                print(f"  {name:>14} ({len(dataset)} images), blur {blur[0]:g} / {blur[1]:g} / {blur[2]:g}: "
-                      f"{figure:5.1f} %")
+            for blur, threshold in decodings:
+                figure = accuracy(maps[0], dataset, blur, threshold)
+                table.setdefault((name, blur, threshold), []).append(figure)
+                print(f"  {name:>14} ({len(dataset)} images), {describe(blur, threshold)}: {figure:5.1f} %")
             if args.views:
                 per_view = [accuracy(view, dataset, DEFAULT_BLUR) for view in maps]
                 shown = ", ".join(f"{'m' if mirrored else ''}{90 * turns}° {figure:.1f}"
@@ -178,8 +196,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {name:>14} views (default blur): {shown}; min {min(per_view):.1f}, max {max(per_view):.1f}, "
                       f"mean {statistics.fmean(per_view):.1f} %; maps of the 8 averaged: {averaged:.1f} %")
     print("mean over the checkpoints:")
-    for (name, blur), figures in table.items():
-        print(f"  {name:>14}, blur {blur[0]:g} / {blur[1]:g} / {blur[2]:g}: {statistics.fmean(figures):5.1f} % "
+    for (name, blur, threshold), figures in table.items():
+        print(f"  {name:>14}, {describe(blur, threshold)}: {statistics.fmean(figures):5.1f} % "
               f"({' / '.join(f'{f:.1f}' for f in figures)})")
     return 0
 
