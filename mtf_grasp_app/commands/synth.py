@@ -38,7 +38,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--generator-version", type=int, choices=GENERATOR_VERSIONS,
                         default=DEFAULT_GENERATOR_VERSION,
                         help=f"label version (default {DEFAULT_GENERATOR_VERSION}); 2: the same images with "
-                             "every round rim labelled all around (docs/pipeline.md)")
+                             "every round rim labelled all around (docs/pipeline.md); runs read a version-2 "
+                             "set through run config 'data-dir', the built-in set is version 1")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

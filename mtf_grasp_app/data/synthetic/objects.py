@@ -282,7 +282,7 @@ def _radial_specs(
     a scissors loop, is not the same all around).
     """
     specs = []
-    circular_rim = radius_fraction and part.half[0] == part.half[1] and part.angle == 0.0
+    circular_rim = radius_fraction > 0 and part.half[0] == part.half[1] and part.angle == 0.0
     rim = RimArc(part.centre, 0.0, 2 * math.pi) if circular_rim else None
     start = rng.uniform(0.0, math.pi)
     for i in range(n):

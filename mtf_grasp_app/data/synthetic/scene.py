@@ -333,10 +333,10 @@ class _Pose:
 
 def _view_grasps(
     model: ObjectModel, rng: np.random.Generator
-) -> tuple[list[Grasp], list[Grasp], list[Grasp]]:
-    """Positives (a subset of the object's, jittered), negatives, and the positives' rim copies.
+) -> tuple[list[Grasp], list[Grasp], list[RimArc | None]]:
+    """Positives (a subset of the object's, jittered) and negatives, in the local frame.
 
-    All in the local frame. The rim copies (:func:`_rim_copies`) draw nothing from ``rng``.
+    Also each positive's rim (None off a round rim), what :func:`_rim_copies` turns.
     """
     pool = len(model.grasps)
     n_pos = int(rng.integers(max(3, pool // 2), min(10, pool) + 1))
@@ -370,8 +370,7 @@ def _view_grasps(
                 distance * math.cos(direction), -distance * math.sin(direction),
                 rng.uniform(-math.pi / 2, math.pi / 2), rng.uniform(30, 70), rng.uniform(14, 28),
             ))
-    rims = [model.rims[i] for i in chosen_indices]
-    return positives, negatives, _rim_copies(positives, rims)
+    return positives, negatives, [model.rims[i] for i in chosen_indices]
 
 
 def _rim_copies(positives: list[Grasp], rims: list[RimArc | None]) -> list[Grasp]:
@@ -631,11 +630,11 @@ def render_view(
         ``rgb`` ``(480, 640, 3)`` uint8, ``depth`` ``(480, 640)`` float32 metres, the object's
         ``mask`` ``(480, 640)`` bool, and the positive and negative rectangles ``(N, 4, 2)``.
     """
-    positives, negatives, rim_copies = _view_grasps(model, rng)
+    positives, negatives, rims = _view_grasps(model, rng)
     pose = _choose_pose(model, positives + negatives, rng)
     if version >= 2:
-        # after the pose: version 2 draws exactly what version 1 drew, so the images are the same
-        positives = positives + rim_copies
+        # after the pose, and drawing nothing: version 2's images are version 1's
+        positives = positives + _rim_copies(positives, rims)
     footprint = _footprint(model, pose)
     depth = _depth_image(footprint, rng)
     mask = np.zeros(IMAGE_SHAPE, dtype=bool)
