@@ -1,0 +1,202 @@
+"""Whether the centralised loop, rather than the model, holds the default back: its optimiser, weights and target.
+
+``mtf-grasp train-central`` trains each epoch with a fresh optimiser (one ``train_local`` call, as
+every federated round starts one), scores the last epoch's weights and trains towards a quality map
+that is 1 all over each rectangle's centre third. This script trains the same model on the same
+data, with the same seeds and learning-rate schedule, under three variants of that loop:
+
+* ``default``: train-central's loop; its accuracies equal train-central's to the image;
+* ``persistent-optimizer``: one optimiser for the whole run (Adam's moments carried across
+  epochs), its learning rate set per epoch by the schedule;
+* ``gaussian-quality``: the quality target peaks at each rectangle's centre (a Gaussian with σ a
+  sixth of the opening along the closing axis and half the jaw across, over the same centre third)
+  instead of being flat; the angle and width targets are unchanged;
+
+and scores, beside each variant's weights, an exponential moving average of them updated after
+every step (one per ``--ema`` decay; the averages copy the network's batch-norm statistics).
+It prints each run's held-out accuracy per epoch every 5 epochs, the final one, the mean of the
+last 10 and the averages' final ones, then a table of the variants' means over the seeds. With
+``--out`` it writes ``OUT/VARIANT-sSEED/{weights,ema-D}/model.pt`` for ``mtf-grasp evaluate``.
+
+Usage::
+
+    python benchmarks/bench_central_loop.py --threads 1 --epochs 40 --seeds 0 1 2 \
+        [--variants default persistent-optimizer gaussian-quality] [--ema 0.99 0.995 0.998] [--out DIR]
+        [--run-config FILE|K=V] [--model M] [--lr LR] ...   # train-central's run settings
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
+
+from mtf_grasp_app.commands.options import (  # noqa: E402
+    add_run_config_option,
+    add_setting_options,
+    settings_from_args,
+)
+from mtf_grasp_app.commands.train_central import LR_SCHEDULES, epoch_learning_rate  # noqa: E402
+from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
+from mtf_grasp_app.data.loading import load_data  # noqa: E402
+from mtf_grasp_app.grasp.checkpoint import save_model  # noqa: E402
+from mtf_grasp_app.grasp.geometry import corners_of, grasps_from_corners  # noqa: E402
+from mtf_grasp_app.grasp.models import build_model  # noqa: E402
+from mtf_grasp_app.grasp.optim import make_optimizer  # noqa: E402
+from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
+from mtf_grasp_app.grasp.threads import configure_threads  # noqa: E402
+from mtf_grasp_app.grasp.training import evaluate, grasp_loss  # noqa: E402
+
+VARIANTS = ("default", "persistent-optimizer", "gaussian-quality")
+SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
+                 "optimizer", "momentum", "standardise-input", "split", "test-fraction", "augment", "augment-mirror")
+# cv2.fillPoly's fixed-point bits, as render_targets fills the same centre thirds
+FILL_SHIFT = 4
+
+
+def gaussian_quality_targets(grasps: np.ndarray, size: int) -> np.ndarray:
+    """:func:`render_targets`, with each centre third's quality a Gaussian peaked at its rectangle's centre."""
+    maps = render_targets(grasps, size)
+    rects = np.asarray(grasps, dtype=np.float64).reshape(-1, 4, 2)
+    if len(rects) == 0:
+        return maps
+    arrays = grasps_from_corners(rects)
+    inner = corners_of(arrays.centre, arrays.angle, arrays.length / 3.0, arrays.width)
+    owner = np.zeros((size, size), dtype=np.int32)  # later rectangles win, as in render_targets
+    for index, polygon in enumerate(np.round(inner * (1 << FILL_SHIFT)).astype(np.int32), start=1):
+        cv2.fillPoly(owner, [polygon], index, lineType=cv2.LINE_8, shift=FILL_SHIFT)
+    rows, cols = np.nonzero(owner)
+    k = owner[rows, cols] - 1
+    dx, dy = cols - arrays.centre[k, 0], rows - arrays.centre[k, 1]
+    cos, sin = np.cos(arrays.angle[k]), np.sin(arrays.angle[k])
+    along, across = dx * cos - dy * sin, dx * sin + dy * cos  # the angle is counter-clockwise on screen
+    sigma_along = np.maximum(arrays.length[k] / 6.0, 0.5)
+    sigma_across = np.maximum(arrays.width[k] / 2.0, 0.5)
+    maps[0][rows, cols] = np.exp(-0.5 * ((along / sigma_along) ** 2 + (across / sigma_across) ** 2))
+    return maps
+
+
+class GaussianQualityDataset(GraspDataset):
+    """A :class:`GraspDataset` whose quality target is :func:`gaussian_quality_targets`'."""
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        x, grasps = self.sample(index)
+        return torch.from_numpy(x), torch.from_numpy(gaussian_quality_targets(grasps, self.image_size))
+
+
+@torch.no_grad()
+def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: float) -> None:
+    """One step of an exponential moving average of ``network``'s weights (its buffers copied)."""
+    for kept, current in zip(average.parameters(), network.parameters(), strict=True):
+        kept.mul_(decay).add_(current, alpha=1.0 - decay)
+    for kept, current in zip(average.buffers(), network.buffers(), strict=True):
+        kept.copy_(current)
+
+
+def train_run(settings, variant: str, epochs: int, lr_schedule: str, decays: list[float]) -> dict:
+    """One run: per-epoch held-out accuracy of the weights and of each moving average; the final networks."""
+    data = load_data(settings.data)
+    dataset_class = GaussianQualityDataset if variant == "gaussian-quality" else GraspDataset
+    train_set = dataset_class(data.train, augment=settings.augment, seed=settings.seed, mirror=settings.augment_mirror)
+    test_set = GraspDataset(data.test, augment=False)
+    torch.manual_seed(settings.seed)  # the weights train-central starts from
+    network = build_model(settings.model, standardise_input=settings.standardise_input)
+    averages = {decay: copy.deepcopy(network) for decay in decays}
+    kept_optimizer = (make_optimizer(network, settings.optimizer, settings.lr, settings.momentum)
+                      if variant == "persistent-optimizer" else None)
+    history = []
+    for epoch in range(1, epochs + 1):
+        lr = epoch_learning_rate(settings.lr, lr_schedule, epoch, epochs)
+        optimizer = kept_optimizer or make_optimizer(network, settings.optimizer, lr, settings.momentum)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        # train_local's shuffling: a generator seeded with the run's seed + the epoch
+        loader = DataLoader(train_set, batch_size=settings.batch_size, shuffle=True,
+                            generator=torch.Generator().manual_seed(settings.seed + epoch))
+        network.train()
+        for x, y in loader:
+            optimizer.zero_grad(set_to_none=True)
+            grasp_loss(network(x), y).backward()
+            optimizer.step()
+            for decay, average in averages.items():
+                update_average(average, network, decay)
+        row = {"weights": evaluate(network, test_set).accuracy}
+        row.update({f"ema-{decay:g}": evaluate(average, test_set).accuracy for decay, average in averages.items()})
+        history.append(row)
+    return {"history": history, "networks": {"weights": network, **{f"ema-{d:g}": a for d, a in averages.items()}},
+            "crop_size": data.train.crop_size}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_run_config_option(parser)
+    add_setting_options(parser, SETTING_FLAGS)
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--epochs", type=int, default=40, help="default 40 (train-central's is 175)")
+    parser.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="cosine")
+    parser.add_argument("--ema", type=float, nargs="*", default=[0.99, 0.995, 0.998],
+                        help="moving-average decays per step (default 0.99 0.995 0.998; none: --ema)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    parser.add_argument("--out", type=Path, help="write each run's networks as model.pt files here")
+    args = parser.parse_args(argv)
+    if args.epochs < 1:
+        parser.error(f"--epochs must be >= 1, got {args.epochs}")
+    if any(not 0 < d < 1 for d in args.ema):
+        parser.error(f"--ema decays must lie in (0, 1), got {args.ema}")
+    return args
+
+
+def describe_run(variant: str, seed: int, history: list[dict[str, float]], seconds: float) -> str:
+    """One line: the weights' accuracy every 5 epochs, final and over the last 10; the averages' final."""
+    curve = " ".join(f"{100 * row['weights']:.1f}" for row in history[4::5])
+    last10 = statistics.fmean(row["weights"] for row in history[-10:])
+    averages = "".join(f"; {name} {100 * value:.1f}%" for name, value in history[-1].items() if name != "weights")
+    return (f"{variant} seed {seed}: every 5 epochs {curve}; final {100 * history[-1]['weights']:.1f}%, "
+            f"last 10 {100 * last10:.1f}%{averages} ({seconds:.0f} s)")
+
+
+def save_networks(folder: Path, settings, run: dict, epochs: int) -> None:
+    """Each network of a run as ``folder/NAME/model.pt``, readable by ``mtf-grasp evaluate``."""
+    for name, network in run["networks"].items():
+        save_model(folder / name / "model.pt", settings.model, network.state_dict(), settings.image_size,
+                   run["crop_size"], standardise_input=settings.standardise_input, dataset=settings.dataset,
+                   epochs=epochs, test_accuracy=run["history"][-1][name], split=settings.data.split,
+                   test_fraction=settings.data.test_fraction, seed=settings.seed)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    configure_threads(args.threads)
+    finals: dict[str, dict[str, list[float]]] = {}
+    for variant in args.variants:
+        for seed in args.seeds:
+            settings = settings_from_args(argparse.Namespace(**{**vars(args), "seed": seed}),
+                                          (*SETTING_FLAGS, "seed"))
+            started = time.perf_counter()
+            run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema)
+            print(describe_run(variant, seed, run["history"], time.perf_counter() - started), flush=True)
+            for name, value in run["history"][-1].items():
+                finals.setdefault(variant, {}).setdefault(name, []).append(value)
+            if args.out is not None:
+                save_networks(args.out / f"{variant}-s{seed}", settings, run, args.epochs)
+    print(f"\nheld-out accuracy after {args.epochs} epochs, seeds {' / '.join(map(str, args.seeds))} (mean)")
+    for variant, by_name in finals.items():
+        for name, values in by_name.items():
+            figures = " / ".join(f"{100 * v:.1f}" for v in values)
+            print(f"  {variant:<22} {name:<10} {figures} ({100 * statistics.fmean(values):.1f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
