@@ -56,6 +56,7 @@ from mtf_grasp_app.grasp.optim import make_optimizer  # noqa: E402
 from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
 from mtf_grasp_app.grasp.threads import configure_threads  # noqa: E402
 from mtf_grasp_app.grasp.training import evaluate, grasp_loss  # noqa: E402
+from mtf_grasp_app.settings import RunSettings  # noqa: E402
 
 VARIANTS = ("default", "persistent-optimizer", "gaussian-quality")
 SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
@@ -103,7 +104,7 @@ def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: fl
         kept.copy_(current)
 
 
-def train_run(settings, variant: str, epochs: int, lr_schedule: str, decays: list[float]) -> dict:
+def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str, decays: list[float]) -> dict:
     """One run: per-epoch held-out accuracy of the weights and of each moving average; the final networks."""
     data = load_data(settings.data)
     dataset_class = GaussianQualityDataset if variant == "gaussian-quality" else GraspDataset
@@ -117,7 +118,8 @@ def train_run(settings, variant: str, epochs: int, lr_schedule: str, decays: lis
     history = []
     for epoch in range(1, epochs + 1):
         lr = epoch_learning_rate(settings.lr, lr_schedule, epoch, epochs)
-        optimizer = kept_optimizer or make_optimizer(network, settings.optimizer, lr, settings.momentum)
+        optimizer = (kept_optimizer if kept_optimizer is not None
+                     else make_optimizer(network, settings.optimizer, lr, settings.momentum))
         for group in optimizer.param_groups:
             group["lr"] = lr
         # train_local's shuffling: a generator seeded with the run's seed + the epoch
@@ -166,7 +168,7 @@ def describe_run(variant: str, seed: int, history: list[dict[str, float]], secon
             f"last 10 {100 * last10:.1f}%{averages} ({seconds:.0f} s)")
 
 
-def save_networks(folder: Path, settings, run: dict, epochs: int) -> None:
+def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int) -> None:
     """Each network of a run as ``folder/NAME/model.pt``, readable by ``mtf-grasp evaluate``."""
     for name, network in run["networks"].items():
         save_model(folder / name / "model.pt", settings.model, network.state_dict(), settings.image_size,
