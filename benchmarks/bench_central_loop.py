@@ -55,7 +55,8 @@ from mtf_grasp_app.grasp.models import build_model  # noqa: E402
 from mtf_grasp_app.grasp.optim import make_optimizer  # noqa: E402
 from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
 from mtf_grasp_app.grasp.threads import configure_threads  # noqa: E402
-from mtf_grasp_app.grasp.training import evaluate, grasp_loss  # noqa: E402
+from mtf_grasp_app.grasp.training import _run_epochs as run_epochs  # noqa: E402
+from mtf_grasp_app.grasp.training import evaluate  # noqa: E402
 from mtf_grasp_app.settings import RunSettings  # noqa: E402
 
 VARIANTS = ("default", "persistent-optimizer", "gaussian-quality")
@@ -113,25 +114,28 @@ def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str
     torch.manual_seed(settings.seed)  # the weights train-central starts from
     network = build_model(settings.model, standardise_input=settings.standardise_input)
     averages = {decay: copy.deepcopy(network) for decay in decays}
-    kept_optimizer = (make_optimizer(network, settings.optimizer, settings.lr, settings.momentum)
-                      if variant == "persistent-optimizer" else None)
+
+    def update_averages(*_: object) -> None:
+        for decay, average in averages.items():
+            update_average(average, network, decay)
+
+    def new_optimizer(lr: float) -> torch.optim.Optimizer:
+        optimizer = make_optimizer(network, settings.optimizer, lr, settings.momentum)
+        optimizer.register_step_post_hook(update_averages)  # the averages follow every step
+        return optimizer
+
+    kept_optimizer = new_optimizer(settings.lr) if variant == "persistent-optimizer" else None
     history = []
     for epoch in range(1, epochs + 1):
         lr = epoch_learning_rate(settings.lr, lr_schedule, epoch, epochs)
-        optimizer = (kept_optimizer if kept_optimizer is not None
-                     else make_optimizer(network, settings.optimizer, lr, settings.momentum))
+        optimizer = kept_optimizer if kept_optimizer is not None else new_optimizer(lr)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        # train_local's shuffling: a generator seeded with the run's seed + the epoch
+        # train_local's shuffling (a generator seeded with the run's seed + the epoch) and its step loop
         loader = DataLoader(train_set, batch_size=settings.batch_size, shuffle=True,
                             generator=torch.Generator().manual_seed(settings.seed + epoch))
         network.train()
-        for x, y in loader:
-            optimizer.zero_grad(set_to_none=True)
-            grasp_loss(network(x), y).backward()
-            optimizer.step()
-            for decay, average in averages.items():
-                update_average(average, network, decay)
+        run_epochs(network, loader, optimizer, 1, torch.device("cpu"))
         row = {"weights": evaluate(network, test_set).accuracy}
         row.update({f"ema-{decay:g}": evaluate(average, test_set).accuracy for decay, average in averages.items()})
         history.append(row)
