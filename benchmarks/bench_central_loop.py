@@ -12,7 +12,12 @@ data, with the same seeds and learning-rate schedule, under three variants of th
   sixth of the opening along the closing axis and half the jaw across, over the same centre third)
   instead of being flat; the angle and width targets are unchanged;
 
-and scores, beside each variant's weights, an exponential moving average of them updated after
+each optionally trained with another loss (``--quality-weight W``: the quality map's term weighs W,
+the other three 1; ``--maps-on-grasps``: the cos, sin and width terms are averaged over the pixels
+whose quality target is positive, where the decoder reads them, instead of over every pixel), and
+trained, with ``--width C`` or ``--residual-blocks N``, as a wider or deeper grconvnet-lite
+(``GRConvNet(channels=C, num_residual=N)``, 8 and 5 by default; no model name builds it, so such runs
+write no ``model.pt``) and scores, beside each variant's weights, an exponential moving average of them updated after
 every step (one per ``--ema`` decay; the averages copy the network's batch-norm statistics).
 It prints each run's held-out accuracy per epoch every 5 epochs, the final one, the mean of the
 last 10 and the averages' final ones, then a table of the variants' means over the seeds. With
@@ -22,6 +27,7 @@ Usage::
 
     python benchmarks/bench_central_loop.py --threads 1 --epochs 40 --seeds 0 1 2 \
         [--variants default persistent-optimizer gaussian-quality] [--ema 0.99 0.995 0.998] [--out DIR]
+        [--quality-weight W] [--maps-on-grasps] [--width C] [--residual-blocks N]
         [--run-config FILE|K=V] [--model M] [--lr LR] ...   # train-central's run settings
 """
 
@@ -29,14 +35,17 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
@@ -52,13 +61,15 @@ from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import save_model  # noqa: E402
 from mtf_grasp_app.grasp.geometry import corners_of, grasps_from_corners  # noqa: E402
 from mtf_grasp_app.grasp.models import build_model  # noqa: E402
+from mtf_grasp_app.grasp.models.grconvnet import GRCONVNET_LITE_CHANNELS  # noqa: E402
 from mtf_grasp_app.grasp.optim import make_optimizer  # noqa: E402
 from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
 from mtf_grasp_app.grasp.threads import configure_threads  # noqa: E402
 from mtf_grasp_app.grasp.training import _run_epochs as run_epochs  # noqa: E402
-from mtf_grasp_app.grasp.training import evaluate  # noqa: E402
+from mtf_grasp_app.grasp.training import evaluate, grasp_loss  # noqa: E402
 from mtf_grasp_app.settings import RunSettings  # noqa: E402
 
+LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 VARIANTS = ("default", "persistent-optimizer", "gaussian-quality")
 SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
                  "optimizer", "momentum", "standardise-input", "split", "test-fraction", "augment", "augment-mirror")
@@ -96,6 +107,24 @@ class GaussianQualityDataset(GraspDataset):
         return torch.from_numpy(x), torch.from_numpy(gaussian_quality_targets(grasps, self.image_size))
 
 
+def benchmark_loss(pred: torch.Tensor, target: torch.Tensor, quality_weight: float = 1.0,
+                   maps_on_grasps: bool = False) -> torch.Tensor:
+    """:func:`grasp_loss` with the quality term weighted and the other three optionally on grasp pixels only.
+
+    With ``quality_weight=1`` and ``maps_on_grasps=False`` it is :func:`grasp_loss` itself.
+    """
+    if not maps_on_grasps:
+        per_map = F.smooth_l1_loss(pred, target, reduction="none", beta=1.0).mean(dim=(0, 2, 3))
+        return quality_weight * per_map[0] + per_map[1:].sum()
+    quality = F.smooth_l1_loss(pred[:, 0], target[:, 0], beta=1.0)
+    on_grasps = (target[:, :1] > 0).expand_as(target[:, 1:])
+    if not on_grasps.any():  # a batch without a labelled grasp trains the quality map alone
+        return quality_weight * quality
+    others = F.smooth_l1_loss(pred[:, 1:][on_grasps].view(-1), target[:, 1:][on_grasps].view(-1),
+                              reduction="sum", beta=1.0) / on_grasps[:, 0].sum()
+    return quality_weight * quality + others
+
+
 @torch.no_grad()
 def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: float) -> None:
     """One step of an exponential moving average of ``network``'s weights (its buffers copied)."""
@@ -105,14 +134,19 @@ def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: fl
         kept.copy_(current)
 
 
-def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str, decays: list[float]) -> dict:
+def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str, decays: list[float],
+              loss_fn: LossFunction = grasp_loss, architecture: dict[str, int] | None = None) -> dict:
     """One run: per-epoch held-out accuracy of the weights and of each moving average; the final networks."""
     data = load_data(settings.data)
     dataset_class = GaussianQualityDataset if variant == "gaussian-quality" else GraspDataset
     train_set = dataset_class(data.train, augment=settings.augment, seed=settings.seed, mirror=settings.augment_mirror)
     test_set = GraspDataset(data.test, augment=False)
     torch.manual_seed(settings.seed)  # the weights train-central starts from
-    network = build_model(settings.model, standardise_input=settings.standardise_input)
+    if architecture:  # grconvnet-lite resized: the "grconvnet" class at lite's width unless given
+        network = build_model("grconvnet", standardise_input=settings.standardise_input,
+                              **{"channels": GRCONVNET_LITE_CHANNELS, **architecture})
+    else:
+        network = build_model(settings.model, standardise_input=settings.standardise_input)
     averages = {decay: copy.deepcopy(network) for decay in decays}
 
     def update_averages(*_: object) -> None:
@@ -135,7 +169,7 @@ def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str
         loader = DataLoader(train_set, batch_size=settings.batch_size, shuffle=True,
                             generator=torch.Generator().manual_seed(settings.seed + epoch))
         network.train()
-        run_epochs(network, loader, optimizer, 1, torch.device("cpu"))
+        run_epochs(network, loader, optimizer, 1, torch.device("cpu"), loss_fn)
         row = {"weights": evaluate(network, test_set).accuracy}
         row.update({f"ema-{decay:g}": evaluate(average, test_set).accuracy for decay, average in averages.items()})
         history.append(row)
@@ -153,11 +187,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="cosine")
     parser.add_argument("--ema", type=float, nargs="*", default=[0.99, 0.995, 0.998],
                         help="moving-average decays per step (default 0.99 0.995 0.998; none: --ema)")
+    parser.add_argument("--quality-weight", type=float, default=1.0,
+                        help="weight of the loss's quality term (default 1, the others weigh 1)")
+    parser.add_argument("--maps-on-grasps", action="store_true",
+                        help="average the cos, sin and width loss terms over positive quality targets only")
+    parser.add_argument("--width", type=int, help="grconvnet-lite's base width C (default 8)")
+    parser.add_argument("--residual-blocks", type=int, help="grconvnet-lite's residual blocks (default 5)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     parser.add_argument("--out", type=Path, help="write each run's networks as model.pt files here")
     args = parser.parse_args(argv)
     if args.epochs < 1:
         parser.error(f"--epochs must be >= 1, got {args.epochs}")
+    if (args.width is not None or args.residual_blocks is not None) and args.model not in (None, "grconvnet-lite"):
+        parser.error(f"--width and --residual-blocks resize grconvnet-lite, not --model {args.model}")
+    if (args.width is not None or args.residual_blocks is not None) and args.out is not None:
+        parser.error("--out writes model.pt files that name their model; a resized network has no name: drop --out")
+    if any(value is not None and value < 1 for value in (args.width, args.residual_blocks)):
+        parser.error(f"--width and --residual-blocks must be >= 1, got {args.width} and {args.residual_blocks}")
+    if not args.quality_weight > 0:
+        parser.error(f"--quality-weight must be > 0, got {args.quality_weight}")
     if any(not 0 < d < 1 for d in args.ema):
         parser.error(f"--ema decays must lie in (0, 1), got {args.ema}")
     return args
@@ -184,13 +232,19 @@ def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int) -
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     configure_threads(args.threads)
+    loss_fn = grasp_loss
+    if args.quality_weight != 1 or args.maps_on_grasps:
+        loss_fn = functools.partial(benchmark_loss, quality_weight=args.quality_weight,
+                                    maps_on_grasps=args.maps_on_grasps)
+    architecture = {key: value for key, value in (("channels", args.width), ("num_residual", args.residual_blocks))
+                    if value is not None}
     finals: dict[str, dict[str, list[float]]] = {}
     for variant in args.variants:
         for seed in args.seeds:
             settings = settings_from_args(argparse.Namespace(**{**vars(args), "seed": seed}),
                                           (*SETTING_FLAGS, "seed"))
             started = time.perf_counter()
-            run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema)
+            run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema, loss_fn, architecture)
             print(describe_run(variant, seed, run["history"], time.perf_counter() - started), flush=True)
             for name, value in run["history"][-1].items():
                 finals.setdefault(variant, {}).setdefault(name, []).append(value)

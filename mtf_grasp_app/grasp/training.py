@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -230,12 +231,14 @@ def _check_training_arguments(
 
 
 def _run_epochs(
-    model: nn.Module, loader: DataLoader, opt: torch.optim.Optimizer, epochs: int, device: torch.device
+    model: nn.Module, loader: DataLoader, opt: torch.optim.Optimizer, epochs: int, device: torch.device,
+    loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = grasp_loss,
 ) -> tuple[int, float]:
     """Optimiser steps over ``epochs`` passes of ``loader``: the step count and the mean loss per example.
 
     The loss is summed on the device in float64 (the same arithmetic as summing Python floats), so
-    a GPU is not made to wait for the host after every step.
+    a GPU is not made to wait for the host after every step. ``loss_fn`` is :func:`grasp_loss` in
+    every caller in the app; the loop benchmark passes variants of it.
     """
     num_steps = 0
     loss_sum = torch.zeros((), dtype=torch.float64, device=device)
@@ -245,7 +248,7 @@ def _run_epochs(
             x = x.to(device, non_blocking=True)
             y = y.to(device, non_blocking=True)
             opt.zero_grad(set_to_none=True)
-            loss = grasp_loss(model(x), y)
+            loss = loss_fn(model(x), y)
             loss.backward()
             opt.step()
             num_steps += 1
