@@ -12,12 +12,14 @@ data, with the same seeds and learning-rate schedule, under three variants of th
   sixth of the opening along the closing axis and half the jaw across, over the same centre third)
   instead of being flat; the angle and width targets are unchanged;
 
-each optionally trained with another loss (``--quality-weight W``: the quality map's term weighs W,
-the other three 1; ``--maps-on-grasps``: the cos, sin and width terms are averaged over the pixels
-whose quality target is positive, where the decoder reads them, instead of over every pixel), and
-trained, with ``--width C`` or ``--residual-blocks N``, as a wider or deeper grconvnet-lite
+Any variant can also be trained with another loss or network: ``--quality-weight W`` weighs the
+quality map's term W (the other three 1); ``--maps-on-grasps`` averages the cos, sin and width terms
+over the pixels whose quality target is positive, where the decoder reads them, instead of over every
+pixel; ``--width C`` and ``--residual-blocks N`` train a wider or deeper grconvnet-lite
 (``GRConvNet(channels=C, num_residual=N)``, 8 and 5 by default; no model name builds it, so such runs
-write no ``model.pt``) and scores, beside each variant's weights, an exponential moving average of them updated after
+write no ``model.pt``).
+
+Beside each run's weights it scores an exponential moving average of them updated after
 every step (one per ``--ema`` decay; the averages copy the network's batch-norm statistics).
 It prints each run's held-out accuracy per epoch every 5 epochs, the final one, the mean of the
 last 10 and the averages' final ones, then a table of the variants' means over the seeds. With
@@ -120,8 +122,8 @@ def benchmark_loss(pred: torch.Tensor, target: torch.Tensor, quality_weight: flo
     on_grasps = (target[:, :1] > 0).expand_as(target[:, 1:])
     if not on_grasps.any():  # a batch without a labelled grasp trains the quality map alone
         return quality_weight * quality
-    others = F.smooth_l1_loss(pred[:, 1:][on_grasps].view(-1), target[:, 1:][on_grasps].view(-1),
-                              reduction="sum", beta=1.0) / on_grasps[:, 0].sum()
+    others = F.smooth_l1_loss(pred[:, 1:][on_grasps], target[:, 1:][on_grasps], reduction="sum",
+                              beta=1.0) / on_grasps[:, 0].sum()
     return quality_weight * quality + others
 
 
@@ -198,8 +200,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.epochs < 1:
         parser.error(f"--epochs must be >= 1, got {args.epochs}")
-    if (args.width is not None or args.residual_blocks is not None) and args.model not in (None, "grconvnet-lite"):
-        parser.error(f"--width and --residual-blocks resize grconvnet-lite, not --model {args.model}")
     if (args.width is not None or args.residual_blocks is not None) and args.out is not None:
         parser.error("--out writes model.pt files that name their model; a resized network has no name: drop --out")
     if any(value is not None and value < 1 for value in (args.width, args.residual_blocks)):
@@ -243,6 +243,9 @@ def main(argv: list[str] | None = None) -> int:
         for seed in args.seeds:
             settings = settings_from_args(argparse.Namespace(**{**vars(args), "seed": seed}),
                                           (*SETTING_FLAGS, "seed"))
+            if architecture and settings.model != "grconvnet-lite":
+                raise SystemExit(f"bench_central_loop.py: --width and --residual-blocks resize grconvnet-lite, "
+                                 f"not the run's model {settings.model!r}")
             started = time.perf_counter()
             run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema, loss_fn, architecture)
             print(describe_run(variant, seed, run["history"], time.perf_counter() - started), flush=True)
