@@ -188,8 +188,10 @@ def _live_actors(marker: Path) -> list[int]:
 
 @pytest.mark.slow
 def test_simulation_on_a_two_node_loopback_cluster(tiny_synthetic, tmp_path):
+    # node-timeout: the seven robots answer the ranking query two at a time, each actor starting cold;
+    # on a loaded machine that took more than the default 120 s (a CI run beside two training jobs)
     run_config = (f'data-dir="{tiny_synthetic}" output-dir="{tmp_path}" run-name="ray" num-server-rounds=1 '
-                  'top-epochs=1 low-epochs=1 local-epochs=1 image-size=32 evaluate-robots=false')
+                  'top-epochs=1 low-epochs=1 local-epochs=1 image-size=32 evaluate-robots=false node-timeout=600.0')
     with loopback_ray_cluster(num_nodes=2, cpus_per_node=1) as (address, node_dirs):
         env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
         result = subprocess.run([MTF_GRASP, "simulate", "--ray-address", address,
