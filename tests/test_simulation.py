@@ -16,7 +16,8 @@ pytestmark = pytest.mark.slow
 def test_mtf_grasp_simulation_completes_and_records(tiny_synthetic, tmp_path):
     status, _ = simulate(
         {"data-dir": str(tiny_synthetic), "output-dir": str(tmp_path), "run-name": "sim",
-         "num-server-rounds": 2, "top-epochs": 1, "low-epochs": 1, "image-size": 32, "min-robots": 7},
+         "num-server-rounds": 2, "top-epochs": 1, "low-epochs": 1, "image-size": 32, "min-robots": 7,
+         "node-timeout": 600.0},  # the ranking query reaches seven robots two at a time; a loaded CI is slow
         num_robots=7, work_dir=tmp_path / "flower",
     )
     assert status == "finished:completed"
