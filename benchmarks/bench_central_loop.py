@@ -68,7 +68,7 @@ from mtf_grasp_app.grasp.optim import make_optimizer  # noqa: E402
 from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
 from mtf_grasp_app.grasp.threads import configure_threads  # noqa: E402
 from mtf_grasp_app.grasp.training import _run_epochs as run_epochs  # noqa: E402
-from mtf_grasp_app.grasp.training import evaluate, grasp_loss  # noqa: E402
+from mtf_grasp_app.grasp.training import evaluate, grasp_loss, grasp_loss_terms  # noqa: E402
 from mtf_grasp_app.settings import RunSettings  # noqa: E402
 
 LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -116,7 +116,7 @@ def benchmark_loss(pred: torch.Tensor, target: torch.Tensor, quality_weight: flo
     With ``quality_weight=1`` and ``maps_on_grasps=False`` it is :func:`grasp_loss` itself.
     """
     if not maps_on_grasps:
-        per_map = F.smooth_l1_loss(pred, target, reduction="none", beta=1.0).mean(dim=(0, 2, 3))
+        per_map = grasp_loss_terms(pred, target)
         return quality_weight * per_map[0] + per_map[1:].sum()
     quality = F.smooth_l1_loss(pred[:, 0], target[:, 0], beta=1.0)
     on_grasps = (target[:, :1] > 0).expand_as(target[:, 1:])

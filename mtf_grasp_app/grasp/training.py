@@ -38,6 +38,7 @@ from mtf_grasp_app.grasp.optim import make_optimizer
 
 __all__ = [
     "grasp_loss",
+    "grasp_loss_terms",
     "TrainStats",
     "train_local",
     "EvalStats",
@@ -51,11 +52,15 @@ logger = logging.getLogger(__name__)
 
 
 def grasp_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Training loss: smooth L1 (β = 1) averaged over pixels and batch, summed over the 4 maps.
+    """Training loss: the sum of :func:`grasp_loss_terms`; each map (quality, cos 2θ, sin 2θ, width) weighs the same."""
+    return grasp_loss_terms(pred, target).sum()
+
+
+def grasp_loss_terms(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Each map's term of :func:`grasp_loss`: smooth L1 (β = 1) averaged over pixels and batch.
 
     Smooth L1 is GR-ConvNet's choice; with targets in ``[-1, 1]`` it acts as a halved MSE for
     small errors and as L1 for large ones, so early, badly wrong predictions do not dominate.
-    Each map (quality, cos 2θ, sin 2θ, width) weighs the same.
 
     Parameters
     ----------
@@ -65,14 +70,13 @@ def grasp_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     Returns
     -------
     torch.Tensor
-        Scalar.
+        ``(4,)``: quality, cos 2θ, sin 2θ, width.
     """
     if pred.shape != target.shape or pred.ndim != 4 or pred.shape[1] != 4:
         raise ValueError(
             f"pred and target must both be (B, 4, S, S); got {tuple(pred.shape)} and {tuple(target.shape)}"
         )
-    per_map = F.smooth_l1_loss(pred, target, reduction="none", beta=1.0).mean(dim=(0, 2, 3))
-    return per_map.sum()
+    return F.smooth_l1_loss(pred, target, reduction="none", beta=1.0).mean(dim=(0, 2, 3))
 
 
 @dataclass
