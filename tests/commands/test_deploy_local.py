@@ -14,6 +14,7 @@ import socket
 import ssl
 import stat
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -112,8 +113,17 @@ def test_deployment_rejects_auth_without_tls_and_unknown_isolation(tmp_path):
 
 def test_processes_of_finds_processes_by_their_flwr_home(tmp_path):
     home = tmp_path / "home"
-    sleeper = subprocess.Popen(["sleep", "60"], env={**os.environ, "FLWR_HOME": str(home)})
+    # The child says "ready" once it runs: Popen returns as soon as exec begins, and /proc/PID/environ
+    # reads empty until the kernel has set the new program's environment up (a loaded CI machine
+    # once read it in that window).
+    sleeper = subprocess.Popen(
+        [sys.executable, "-c", "import time; print('ready', flush=True); time.sleep(60)"],
+        env={**os.environ, "FLWR_HOME": str(home)},
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
+        assert sleeper.stdout.readline() == "ready\n"
         assert sleeper.pid in processes_of(home)
         assert sleeper.pid not in processes_of(tmp_path / "other")
     finally:
