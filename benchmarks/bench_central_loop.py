@@ -17,7 +17,11 @@ quality map's term W (the other three 1); ``--maps-on-grasps`` averages the cos,
 over the pixels whose quality target is positive, where the decoder reads them, instead of over every
 pixel; ``--width C`` and ``--residual-blocks N`` train a wider or deeper grconvnet-lite
 (``GRConvNet(channels=C, num_residual=N)``, 8 and 5 by default; no model name builds it, so such runs
-write no ``model.pt``).
+write no ``model.pt``). ``--init-seed N`` starts the network from the weights
+``torch.manual_seed(N)`` gives instead of the run's seed, which still draws the split, the
+shuffling and the augmentation: it tells a split's difficulty from its starting weights'.
+``--warmup-epochs K`` scales the schedule's rate of epoch ``e`` by ``min(1, e / K)``, a linear
+warm-up over the first K epochs (the rate is set per epoch, as train-central sets it).
 
 Beside each run's weights it scores an exponential moving average of them updated after
 every step (one per ``--ema`` decay; the averages copy the network's batch-norm statistics).
@@ -29,7 +33,8 @@ Usage::
 
     python benchmarks/bench_central_loop.py --threads 1 --epochs 40 --seeds 0 1 2 \
         [--variants default persistent-optimizer gaussian-quality] [--ema 0.99 0.995 0.998] [--out DIR]
-        [--quality-weight W] [--maps-on-grasps] [--width C] [--residual-blocks N]
+        [--quality-weight W] [--maps-on-grasps] [--width C] [--residual-blocks N] [--init-seed N]
+        [--warmup-epochs K]
         [--run-config FILE|K=V] [--model M] [--lr LR] ...   # train-central's run settings
 """
 
@@ -137,13 +142,18 @@ def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: fl
 
 
 def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str, decays: list[float],
-              loss_fn: LossFunction = grasp_loss, architecture: dict[str, int] | None = None) -> dict:
-    """One run: per-epoch held-out accuracy of the weights and of each moving average; the final networks."""
+              loss_fn: LossFunction = grasp_loss, architecture: dict[str, int] | None = None,
+              init_seed: int | None = None, warmup_epochs: int = 0) -> dict:
+    """One run: per-epoch held-out accuracy of the weights and of each moving average; the final networks.
+
+    ``init_seed`` (default: the run's seed) seeds the network's starting weights only;
+    ``warmup_epochs`` > 0 ramps the rate up linearly over that many epochs.
+    """
     data = load_data(settings.data)
     dataset_class = GaussianQualityDataset if variant == "gaussian-quality" else GraspDataset
     train_set = dataset_class(data.train, augment=settings.augment, seed=settings.seed, mirror=settings.augment_mirror)
     test_set = GraspDataset(data.test, augment=False)
-    torch.manual_seed(settings.seed)  # the weights train-central starts from
+    torch.manual_seed(settings.seed if init_seed is None else init_seed)  # train-central's: the run's seed
     if architecture:  # grconvnet-lite resized: the "grconvnet" class at lite's width unless given
         network = build_model("grconvnet", standardise_input=settings.standardise_input,
                               **{"channels": GRCONVNET_LITE_CHANNELS, **architecture})
@@ -164,6 +174,8 @@ def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str
     history = []
     for epoch in range(1, epochs + 1):
         lr = epoch_learning_rate(settings.lr, lr_schedule, epoch, epochs)
+        if warmup_epochs:
+            lr *= min(1.0, epoch / warmup_epochs)
         optimizer = kept_optimizer if kept_optimizer is not None else new_optimizer(lr)
         for group in optimizer.param_groups:
             group["lr"] = lr
@@ -195,6 +207,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="average the cos, sin and width loss terms over positive quality targets only")
     parser.add_argument("--width", type=int, help="grconvnet-lite's base width C (default 8)")
     parser.add_argument("--residual-blocks", type=int, help="grconvnet-lite's residual blocks (default 5)")
+    parser.add_argument("--init-seed", type=int,
+                        help="seed of the network's starting weights only (default: each run's seed)")
+    parser.add_argument("--warmup-epochs", type=int, default=0,
+                        help="ramp the rate up linearly over the first K epochs (default 0: none)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     parser.add_argument("--out", type=Path, help="write each run's networks as model.pt files here")
     args = parser.parse_args(argv)
@@ -204,6 +220,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--out writes model.pt files that name their model; a resized network has no name: drop --out")
     if any(value is not None and value < 1 for value in (args.width, args.residual_blocks)):
         parser.error(f"--width and --residual-blocks must be >= 1, got {args.width} and {args.residual_blocks}")
+    if args.warmup_epochs < 0 or args.warmup_epochs > args.epochs:
+        parser.error(f"--warmup-epochs must lie in [0, --epochs], got {args.warmup_epochs}")
     if not args.quality_weight > 0:
         parser.error(f"--quality-weight must be > 0, got {args.quality_weight}")
     if any(not 0 < d < 1 for d in args.ema):
@@ -211,7 +229,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def describe_run(variant: str, seed: int, history: list[dict[str, float]], seconds: float) -> str:
+def describe_run(variant: str, seed: int | str, history: list[dict[str, float]], seconds: float) -> str:
     """One line: the weights' accuracy every 5 epochs, final and over the last 10; the averages' final."""
     curve = " ".join(f"{100 * row['weights']:.1f}" for row in history[4::5])
     last10 = statistics.fmean(row["weights"] for row in history[-10:])
@@ -247,8 +265,10 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(f"bench_central_loop.py: --width and --residual-blocks resize grconvnet-lite, "
                                  f"not the run's model {settings.model!r}")
             started = time.perf_counter()
-            run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema, loss_fn, architecture)
-            print(describe_run(variant, seed, run["history"], time.perf_counter() - started), flush=True)
+            run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema, loss_fn, architecture,
+                            args.init_seed, args.warmup_epochs)
+            label = f"{seed} (init {args.init_seed})" if args.init_seed is not None else f"{seed}"
+            print(describe_run(variant, label, run["history"], time.perf_counter() - started), flush=True)
             for name, value in run["history"][-1].items():
                 finals.setdefault(variant, {}).setdefault(name, []).append(value)
             if args.out is not None:
