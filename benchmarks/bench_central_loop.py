@@ -19,7 +19,7 @@ pixel; ``--width C`` and ``--residual-blocks N`` train a wider or deeper grconvn
 (``GRConvNet(channels=C, num_residual=N)``, 8 and 5 by default; no model name builds it, so such runs
 write no ``model.pt``). ``--init-seed N`` starts the network from the weights
 ``torch.manual_seed(N)`` gives instead of the run's seed, which still draws the split, the
-shuffling and the augmentation: it tells a split's difficulty from its starting weights'.
+shuffling and the augmentation: it tells a split's difficulty from its starting weights.
 ``--warmup-epochs K`` scales the schedule's rate of epoch ``e`` by ``min(1, e / K)``, a linear
 warm-up over the first K epochs (the rate is set per epoch, as train-central sets it).
 
@@ -229,8 +229,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def describe_run(variant: str, seed: int | str, history: list[dict[str, float]], seconds: float) -> str:
-    """One line: the weights' accuracy every 5 epochs, final and over the last 10; the averages' final."""
+def describe_run(variant: str, seed: str, history: list[dict[str, float]], seconds: float) -> str:
+    """One line: the weights' accuracy every 5 epochs, final and over the last 10; the averages' final.
+
+    ``seed`` is the run's seed as printed, with its start seed when ``--init-seed`` gives one.
+    """
     curve = " ".join(f"{100 * row['weights']:.1f}" for row in history[4::5])
     last10 = statistics.fmean(row["weights"] for row in history[-10:])
     averages = "".join(f"; {name} {100 * value:.1f}%" for name, value in history[-1].items() if name != "weights")
