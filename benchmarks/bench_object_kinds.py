@@ -28,6 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from mtf_grasp_app.data.categories import read_cornell_z_txt  # noqa: E402
 from mtf_grasp_app.data.synthetic.objects import COLOURS  # noqa: E402
 
+#: The columns of ``mtf-grasp evaluate``'s per-image CSV that this script reads.
+CSV_COLUMNS = {"sample_id", "success", "quality"}
+
 
 def object_kind(description: str) -> str:
     """The description without a leading colour word (``green_bowl`` -> ``bowl``); others unchanged."""
@@ -52,8 +55,16 @@ def main(argv: list[str] | None = None) -> int:
              for sample_id, entry in read_cornell_z_txt(args.data_dir / "z.txt").items()}
     images, successes, no_grasp = Counter(), Counter(), Counter()
     for path in args.csvs:
-        with path.open(newline="") as handle:
-            for line, row in enumerate(csv.DictReader(handle), start=2):
+        try:
+            handle = path.open(newline="")
+        except OSError as error:
+            sys.exit(f"{path}: cannot read it ({error.strerror}); give per-image.csv files of mtf-grasp evaluate")
+        with handle:
+            reader = csv.DictReader(handle)
+            missing = sorted(CSV_COLUMNS - set(reader.fieldnames or ()))
+            if missing:
+                sys.exit(f"{path}:1: no column {', '.join(missing)}; not a per-image.csv of mtf-grasp evaluate")
+            for line, row in enumerate(reader, start=2):
                 try:
                     kind = kinds[row["sample_id"]]
                 except KeyError:
