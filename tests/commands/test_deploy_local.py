@@ -129,6 +129,7 @@ def test_processes_of_finds_processes_by_their_flwr_home(tmp_path):
     finally:
         sleeper.kill()
         sleeper.wait()
+        sleeper.stdout.close()
     assert sleeper.pid not in processes_of(home)
 
 
