@@ -331,16 +331,27 @@ def processes_of(home: Path) -> list[int]:
 def stop_processes_of(home: Path, timeout: float = 15) -> list[int]:
     """SIGTERM every process of :func:`processes_of`, SIGKILL those left after ``timeout`` s.
 
+    It scans again while it waits and sends SIGTERM to every process it finds for the first time
+    (one started meanwhile, such as a ClientApp a SuperExec was launching), and it scans a second
+    time before it trusts an empty scan: a process inside ``exec`` reads an empty environment for a
+    moment, so one scan can miss it.
+
     Returns the PIDs that had to be killed, once they are gone (a killed process can take a moment
     to be torn down, and a caller checking right after must not find it running).
     """
-    left = processes_of(home)
-    for pid in left:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.kill(pid, signal.SIGTERM)
     deadline = time.monotonic() + timeout
-    while left and time.monotonic() < deadline:
-        time.sleep(0.3)
+    terminated: set[int] = set()
+    left = processes_of(home)
+    scans_found_none = 0
+    while time.monotonic() < deadline:
+        for pid in set(left) - terminated:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGTERM)
+            terminated.add(pid)
+        scans_found_none = 0 if left else scans_found_none + 1
+        if scans_found_none == 2:
+            break
+        time.sleep(0.05 if not left else 0.3)
         left = processes_of(home)
     for pid in left:
         with contextlib.suppress(ProcessLookupError, PermissionError):

@@ -99,6 +99,27 @@ def test_stop_leaves_no_process_of_its_flwr_home(tmp_path):
     stubborn.wait(timeout=5)
 
 
+def test_stop_processes_of_looks_again_after_a_scan_that_missed_a_process(tmp_path, monkeypatch):
+    home = tmp_path / "home"
+    sleeper = subprocess.Popen(["sleep", "300"], env={**os.environ, "FLWR_HOME": str(home)})
+    try:
+        deadline = time.monotonic() + 30
+        while sleeper.pid not in flower_processes.processes_of(home) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        real_scan, scans = flower_processes.processes_of, []
+
+        def first_scan_misses(h):  # as a scan that falls inside the process's exec would
+            scans.append(h)
+            return [] if len(scans) == 1 else real_scan(h)
+
+        monkeypatch.setattr(flower_processes, "processes_of", first_scan_misses)
+        assert flower_processes.stop_processes_of(home, timeout=10) == []  # none had to be killed
+        assert sleeper.wait(timeout=5) == -signal.SIGTERM
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
 def test_a_stop_signal_becomes_interrupted_and_waits_for_the_cleanup(tmp_path):
     with pytest.raises(Interrupted) as caught, stop_on_signals():
         os.kill(os.getpid(), signal.SIGTERM)
