@@ -11,6 +11,11 @@ data, with the same seeds and learning-rate schedule, under three variants of th
 * ``gaussian-quality``: the quality target peaks at each rectangle's centre (a Gaussian with σ a
   sixth of the opening along the closing axis and half the jaw across, over the same centre third)
   instead of being flat; the angle and width targets are unchanged;
+* ``angle-bins``: one quality map per angle bin (``--angle-bins K``, K bins of 180°/K), each
+  rectangle's centre third painted into its own angle's bin only, so overlapping grasps of different
+  angles no longer share one quality map; the cos, sin and width maps stay. In evaluation each bin is
+  decoded as a model's four maps are (its quality map, the regressed angle clamped into the bin, the
+  shared width) and the highest of the bins' top grasps is the image's. Such runs write no ``model.pt``;
 
 Any variant can also be trained with another loss or network: ``--quality-weight W`` weighs the
 quality map's term W (the other three 1); ``--maps-on-grasps`` averages the cos, sin and width terms
@@ -27,14 +32,15 @@ Beside each run's weights it scores an exponential moving average of them update
 every step (one per ``--ema`` decay; the averages copy the network's batch-norm statistics).
 It prints each run's held-out accuracy per epoch every 5 epochs, the final one, the mean of the
 last 10 and the averages' final ones, then a table of the variants' means over the seeds. With
-``--out`` it writes ``OUT/VARIANT-sSEED/{weights,ema-D}/model.pt`` for ``mtf-grasp evaluate``.
+``--out`` it writes ``OUT/VARIANT-sSEED[-initN]/{weights,ema-D}/model.pt`` for ``mtf-grasp evaluate``
+(each records the run's seed, the start's seed and the warm-up).
 
 Usage::
 
     python benchmarks/bench_central_loop.py --threads 1 --epochs 40 --seeds 0 1 2 \
         [--variants default persistent-optimizer gaussian-quality] [--ema 0.99 0.995 0.998] [--out DIR]
         [--quality-weight W] [--maps-on-grasps] [--width C] [--residual-blocks N] [--init-seed N]
-        [--warmup-epochs K]
+        [--warmup-epochs K] [--angle-bins K]
         [--run-config FILE|K=V] [--model M] [--lr LR] ...   # train-central's run settings
 """
 
@@ -43,6 +49,7 @@ from __future__ import annotations
 import argparse
 import copy
 import functools
+import math
 import statistics
 import sys
 import time
@@ -66,7 +73,9 @@ from mtf_grasp_app.commands.train_central import LR_SCHEDULES, epoch_learning_ra
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import save_model  # noqa: E402
-from mtf_grasp_app.grasp.geometry import corners_of, grasps_from_corners  # noqa: E402
+from mtf_grasp_app.grasp.decode import decode_grasps, find_peaks, smooth_maps  # noqa: E402
+from mtf_grasp_app.grasp.geometry import Grasp, corners_of, grasps_from_corners  # noqa: E402
+from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
 from mtf_grasp_app.grasp.models import build_model  # noqa: E402
 from mtf_grasp_app.grasp.models.grconvnet import GRCONVNET_LITE_CHANNELS  # noqa: E402
 from mtf_grasp_app.grasp.optim import make_optimizer  # noqa: E402
@@ -77,7 +86,7 @@ from mtf_grasp_app.grasp.training import evaluate, grasp_loss, grasp_loss_terms 
 from mtf_grasp_app.settings import RunSettings  # noqa: E402
 
 LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-VARIANTS = ("default", "persistent-optimizer", "gaussian-quality")
+VARIANTS = ("default", "persistent-optimizer", "gaussian-quality", "angle-bins")
 SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
                  "optimizer", "momentum", "standardise-input", "split", "test-fraction", "augment", "augment-mirror")
 # cv2.fillPoly's fixed-point bits, as render_targets fills the same centre thirds
@@ -114,6 +123,86 @@ class GaussianQualityDataset(GraspDataset):
         return torch.from_numpy(x), torch.from_numpy(gaussian_quality_targets(grasps, self.image_size))
 
 
+def angle_bin_of(angle: np.ndarray, bins: int) -> np.ndarray:
+    """The bin (0 … bins − 1) of each angle in ``[-π/2, π/2)``, bins 180°/``bins`` wide from −90°."""
+    return np.floor((np.asarray(angle) + np.pi / 2) / (np.pi / bins)).astype(np.int64).clip(0, bins - 1)
+
+
+def angle_bin_targets(grasps: np.ndarray, size: int, bins: int) -> np.ndarray:
+    """``(bins + 3, S, S)``: a quality map per angle bin, then :func:`render_targets`' cos, sin and width."""
+    maps = render_targets(grasps, size)
+    targets = np.zeros((bins + 3, size, size), dtype=np.float32)
+    targets[bins:] = maps[1:]
+    rects = np.asarray(grasps, dtype=np.float64).reshape(-1, 4, 2)
+    if len(rects) == 0:
+        return targets
+    arrays = grasps_from_corners(rects)
+    inner = corners_of(arrays.centre, arrays.angle, arrays.length / 3.0, arrays.width)
+    polygons = np.round(inner * (1 << FILL_SHIFT)).astype(np.int32)
+    for polygon, angle_bin in zip(polygons, angle_bin_of(arrays.angle, bins), strict=True):
+        cv2.fillPoly(targets[angle_bin], [polygon], 1.0, lineType=cv2.LINE_8, shift=FILL_SHIFT)
+    return targets
+
+
+class AngleBinDataset(GraspDataset):
+    """A :class:`GraspDataset` whose targets are :func:`angle_bin_targets`'."""
+
+    def __init__(self, *args: object, bins: int, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self.bins = bins
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        x, grasps = self.sample(index)
+        return torch.from_numpy(x), torch.from_numpy(angle_bin_targets(grasps, self.image_size, self.bins))
+
+
+def bin_grasp_maps(raw: np.ndarray, bins: int, angle_bin: int) -> np.ndarray:
+    """The four maps the decoder reads for one angle bin of raw ``(bins + 3, S, S)`` maps.
+
+    Quality is the bin's own map; the angle is the regressed one clamped into the bin (so the bin
+    chooses the angle family and the regression only refines it), at the regressed (cos, sin)
+    vector's length, so that the decoder's blur weighs pixels as it weighs a plain model's (with one
+    bin the maps are the raw ones); the width map is shared.
+    """
+    half_bin = math.pi / (2 * bins)
+    centre = -math.pi / 2 + (2 * angle_bin + 1) * half_bin
+    cos2, sin2 = raw[bins], raw[bins + 1]
+    regressed = 0.5 * np.arctan2(sin2, cos2)
+    offset = np.remainder(regressed - centre + math.pi / 2, math.pi) - math.pi / 2
+    angle = centre + np.clip(offset, -half_bin, half_bin)
+    length = np.hypot(cos2, sin2)
+    return np.stack([raw[angle_bin], length * np.cos(2 * angle), length * np.sin(2 * angle),
+                     raw[bins + 2]]).astype(np.float32)
+
+
+def angle_bin_top_grasp(raw: np.ndarray, bins: int) -> Grasp | None:
+    """The highest of the bins' top grasps (each bin decoded as a model's four maps are), or None."""
+    tops = []  # (the peak's smoothed quality, its grasp) of each bin that has a peak
+    for angle_bin in range(bins):
+        maps = bin_grasp_maps(raw, bins, angle_bin)
+        peaks = find_peaks(smooth_maps(maps)[0], max_peaks=1)
+        if peaks:
+            tops.append((peaks[0][2], decode_grasps(maps)[0]))
+    return max(tops, key=lambda top: top[0])[1] if tops else None
+
+
+@torch.no_grad()
+def angle_bin_accuracy(network: torch.nn.Module, test_set: GraspDataset, bins: int) -> float:
+    """Top-1 rectangle-metric accuracy of an angle-bins network (no grasp = a failure), as ``evaluate``'s."""
+    network.eval()
+    successes = 0
+    for index in range(len(test_set)):
+        raw = network(test_set[index][0][None])[0].numpy()
+        top = angle_bin_top_grasp(raw, bins)
+        successes += top is not None and is_grasp_success(top, test_set.ground_truth(index))
+    return successes / len(test_set)
+
+
+def angle_bin_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """:func:`grasp_loss` over every map of the angle bins' targets: each map's smooth L1 mean, summed."""
+    return F.smooth_l1_loss(pred, target, reduction="none", beta=1.0).mean(dim=(0, 2, 3)).sum()
+
+
 def benchmark_loss(pred: torch.Tensor, target: torch.Tensor, quality_weight: float = 1.0,
                    maps_on_grasps: bool = False) -> torch.Tensor:
     """:func:`grasp_loss` with the quality term weighted and the other three optionally on grasp pixels only.
@@ -143,15 +232,20 @@ def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: fl
 
 def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str, decays: list[float],
               loss_fn: LossFunction = grasp_loss, architecture: dict[str, int] | None = None,
-              init_seed: int | None = None, warmup_epochs: int = 0) -> dict:
+              init_seed: int | None = None, warmup_epochs: int = 0, angle_bins: int = 6) -> dict:
     """One run: per-epoch held-out accuracy of the weights and of each moving average; the final networks.
 
     ``init_seed`` (default: the run's seed) seeds the network's starting weights only;
     ``warmup_epochs`` > 0 ramps the rate up linearly over that many epochs.
     """
     data = load_data(settings.data)
-    dataset_class = GaussianQualityDataset if variant == "gaussian-quality" else GraspDataset
-    train_set = dataset_class(data.train, augment=settings.augment, seed=settings.seed, mirror=settings.augment_mirror)
+    train_options = {"augment": settings.augment, "seed": settings.seed, "mirror": settings.augment_mirror}
+    if variant == "gaussian-quality":
+        train_set = GaussianQualityDataset(data.train, **train_options)
+    elif variant == "angle-bins":
+        train_set = AngleBinDataset(data.train, bins=angle_bins, **train_options)
+    else:
+        train_set = GraspDataset(data.train, **train_options)
     test_set = GraspDataset(data.test, augment=False)
     torch.manual_seed(settings.seed if init_seed is None else init_seed)  # train-central's: the run's seed
     if architecture:  # grconvnet-lite resized: the "grconvnet" class at lite's width unless given
@@ -159,6 +253,17 @@ def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str
                               **{"channels": GRCONVNET_LITE_CHANNELS, **architecture})
     else:
         network = build_model(settings.model, standardise_input=settings.standardise_input)
+    if variant == "angle-bins":
+        body = network.network if settings.standardise_input else network
+        if not hasattr(body, "heads"):
+            raise SystemExit(f"bench_central_loop.py: angle-bins replaces the heads of a grconvnet or ggcnn "
+                             f"network; {settings.model!r} has none")
+        body.heads = torch.nn.Conv2d(body.heads.quality.in_channels, angle_bins + 3, kernel_size=1)
+        loss_fn = angle_bin_loss
+        score = functools.partial(angle_bin_accuracy, test_set=test_set, bins=angle_bins)
+    else:
+        def score(candidate: torch.nn.Module) -> float:
+            return evaluate(candidate, test_set).accuracy
     averages = {decay: copy.deepcopy(network) for decay in decays}
 
     def update_averages(*_: object) -> None:
@@ -184,8 +289,8 @@ def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str
                             generator=torch.Generator().manual_seed(settings.seed + epoch))
         network.train()
         run_epochs(network, loader, optimizer, 1, torch.device("cpu"), loss_fn)
-        row = {"weights": evaluate(network, test_set).accuracy}
-        row.update({f"ema-{decay:g}": evaluate(average, test_set).accuracy for decay, average in averages.items()})
+        row = {"weights": score(network)}
+        row.update({f"ema-{decay:g}": score(average) for decay, average in averages.items()})
         history.append(row)
     return {"history": history, "networks": {"weights": network, **{f"ema-{d:g}": a for d, a in averages.items()}},
             "crop_size": data.train.crop_size}
@@ -211,6 +316,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="seed of the network's starting weights only (default: each run's seed)")
     parser.add_argument("--warmup-epochs", type=int, default=0,
                         help="ramp the rate up linearly over the first K epochs (default 0: none)")
+    parser.add_argument("--angle-bins", type=int, default=6,
+                        help="the angle-bins variant's number of bins over 180 degrees (default 6)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     parser.add_argument("--out", type=Path, help="write each run's networks as model.pt files here")
     args = parser.parse_args(argv)
@@ -220,6 +327,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--out writes model.pt files that name their model; a resized network has no name: drop --out")
     if any(value is not None and value < 1 for value in (args.width, args.residual_blocks)):
         parser.error(f"--width and --residual-blocks must be >= 1, got {args.width} and {args.residual_blocks}")
+    if "angle-bins" in args.variants and args.out is not None:
+        parser.error("--out writes model.pt files that name their model; angle-bins' network has no name: drop --out")
+    if args.angle_bins < 1:
+        parser.error(f"--angle-bins must be >= 1, got {args.angle_bins}")
     if args.warmup_epochs < 0 or args.warmup_epochs > args.epochs:
         parser.error(f"--warmup-epochs must lie in [0, --epochs], got {args.warmup_epochs}")
     if not args.quality_weight > 0:
@@ -241,13 +352,19 @@ def describe_run(variant: str, seed: str, history: list[dict[str, float]], secon
             f"last 10 {100 * last10:.1f}%{averages} ({seconds:.0f} s)")
 
 
-def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int) -> None:
-    """Each network of a run as ``folder/NAME/model.pt``, readable by ``mtf-grasp evaluate``."""
+def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int, init_seed: int | None = None,
+                  warmup_epochs: int = 0) -> None:
+    """Each network of a run as ``folder/NAME/model.pt``, readable by ``mtf-grasp evaluate``.
+
+    ``seed`` is the run's (it draws the split ``evaluate --split held-out`` rebuilds); ``init_seed``
+    is the seed of the starting weights, the run's own unless ``--init-seed`` gave another.
+    """
     for name, network in run["networks"].items():
         save_model(folder / name / "model.pt", settings.model, network.state_dict(), settings.image_size,
                    run["crop_size"], standardise_input=settings.standardise_input, dataset=settings.dataset,
                    epochs=epochs, test_accuracy=run["history"][-1][name], split=settings.data.split,
-                   test_fraction=settings.data.test_fraction, seed=settings.seed)
+                   test_fraction=settings.data.test_fraction, seed=settings.seed,
+                   init_seed=settings.seed if init_seed is None else init_seed, warmup_epochs=warmup_epochs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -269,13 +386,15 @@ def main(argv: list[str] | None = None) -> int:
                                  f"not the run's model {settings.model!r}")
             started = time.perf_counter()
             run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema, loss_fn, architecture,
-                            args.init_seed, args.warmup_epochs)
+                            args.init_seed, args.warmup_epochs, args.angle_bins)
             label = f"{seed} (init {args.init_seed})" if args.init_seed is not None else f"{seed}"
             print(describe_run(variant, label, run["history"], time.perf_counter() - started), flush=True)
             for name, value in run["history"][-1].items():
                 finals.setdefault(variant, {}).setdefault(name, []).append(value)
             if args.out is not None:
-                save_networks(args.out / f"{variant}-s{seed}", settings, run, args.epochs)
+                start = "" if args.init_seed is None else f"-init{args.init_seed}"
+                save_networks(args.out / f"{variant}-s{seed}{start}", settings, run, args.epochs, args.init_seed,
+                              args.warmup_epochs)
     print(f"\nheld-out accuracy after {args.epochs} epochs, seeds {' / '.join(map(str, args.seeds))} (mean)")
     for variant, by_name in finals.items():
         for name, values in by_name.items():
