@@ -3,7 +3,8 @@
 For a ``model.pt`` and the run's held-out split (or the training split) it prints the top-1
 accuracy and what it would become if one part of each top-1 grasp were replaced by that of the
 ground-truth rectangle nearest to it (its angle, its opening, both), how often any of the five
-highest peaks succeeds, and how far the top-1 centre lies from the nearest rectangle's centre.
+highest peaks succeeds, how often its own angle and opening would succeed at the nearest
+rectangle's centre, and how far the top-1 centre lies from that centre.
 If replacing angle and opening helps little and the centre is often far, the quality map's peak
 is what fails, not the angle or width maps.
 
@@ -58,6 +59,8 @@ def failure_modes(maps: np.ndarray, truths: np.ndarray) -> dict[str, bool | floa
         "top-1, nearest truth's opening": is_grasp_success(_grasp(top.x, top.y, top.angle, nearest.length), truths),
         "top-1, nearest truth's angle and opening": is_grasp_success(
             _grasp(top.x, top.y, nearest.angle, nearest.length), truths),
+        "top-1 angle and opening at the nearest centre": is_grasp_success(
+            _grasp(nearest.x, nearest.y, top.angle, top.length), truths),
         "any of the 5 highest peaks": any(is_grasp_success(p, truths) for p in peaks),
         "top-1 centre within 4 px of a truth's": math.hypot(nearest.x - top.x, nearest.y - top.y) <= 4.0,
         "distance": math.hypot(nearest.x - top.x, nearest.y - top.y),
@@ -86,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
             totals.update({key: int(value) for key, value in figures.items()})
         print(f"{name} split, {len(dataset)} images:")
         for key, count in totals.items():
-            print(f"  {key:<42} {count / len(dataset):6.1%}")
+            print(f"  {key:<46} {count / len(dataset):6.1%}")
         quartiles = ", ".join(f"{v:.1f}" for v in np.percentile(distances, [25, 50, 75, 90]))
         print(f"  top-1 centre to the nearest truth's, px: 25/50/75/90th percentile {quartiles}")
     return 0
