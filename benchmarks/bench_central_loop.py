@@ -74,7 +74,7 @@ from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import save_model  # noqa: E402
 from mtf_grasp_app.grasp.decode import decode_grasps, find_peaks, smooth_maps  # noqa: E402
-from mtf_grasp_app.grasp.geometry import Grasp, corners_of, grasps_from_corners  # noqa: E402
+from mtf_grasp_app.grasp.geometry import Grasp, GraspArrays, corners_of, grasps_from_corners  # noqa: E402
 from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
 from mtf_grasp_app.grasp.models import build_model  # noqa: E402
 from mtf_grasp_app.grasp.models.grconvnet import GRCONVNET_LITE_CHANNELS  # noqa: E402
@@ -93,16 +93,22 @@ SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "cr
 FILL_SHIFT = 4
 
 
+def centre_thirds(rects: np.ndarray) -> tuple[GraspArrays, np.ndarray]:
+    """The rectangles ``(N, 4, 2)`` as arrays and the fixed-point polygons of the centre thirds render_targets fills."""
+    arrays = grasps_from_corners(rects)
+    inner = corners_of(arrays.centre, arrays.angle, arrays.length / 3.0, arrays.width)
+    return arrays, np.round(inner * (1 << FILL_SHIFT)).astype(np.int32)
+
+
 def gaussian_quality_targets(grasps: np.ndarray, size: int) -> np.ndarray:
     """:func:`render_targets`, with each centre third's quality a Gaussian peaked at its rectangle's centre."""
     maps = render_targets(grasps, size)
     rects = np.asarray(grasps, dtype=np.float64).reshape(-1, 4, 2)
     if len(rects) == 0:
         return maps
-    arrays = grasps_from_corners(rects)
-    inner = corners_of(arrays.centre, arrays.angle, arrays.length / 3.0, arrays.width)
+    arrays, polygons = centre_thirds(rects)
     owner = np.zeros((size, size), dtype=np.int32)  # later rectangles win, as in render_targets
-    for index, polygon in enumerate(np.round(inner * (1 << FILL_SHIFT)).astype(np.int32), start=1):
+    for index, polygon in enumerate(polygons, start=1):
         cv2.fillPoly(owner, [polygon], index, lineType=cv2.LINE_8, shift=FILL_SHIFT)
     rows, cols = np.nonzero(owner)
     k = owner[rows, cols] - 1
@@ -136,9 +142,7 @@ def angle_bin_targets(grasps: np.ndarray, size: int, bins: int) -> np.ndarray:
     rects = np.asarray(grasps, dtype=np.float64).reshape(-1, 4, 2)
     if len(rects) == 0:
         return targets
-    arrays = grasps_from_corners(rects)
-    inner = corners_of(arrays.centre, arrays.angle, arrays.length / 3.0, arrays.width)
-    polygons = np.round(inner * (1 << FILL_SHIFT)).astype(np.int32)
+    arrays, polygons = centre_thirds(rects)
     for polygon, angle_bin in zip(polygons, angle_bin_of(arrays.angle, bins), strict=True):
         cv2.fillPoly(targets[angle_bin], [polygon], 1.0, lineType=cv2.LINE_8, shift=FILL_SHIFT)
     return targets
