@@ -27,6 +27,10 @@ write no ``model.pt``). ``--init-seed N`` starts the network from the weights
 shuffling and the augmentation: it tells a split's difficulty from its starting weights.
 ``--warmup-epochs K`` scales the schedule's rate of epoch ``e`` by ``min(1, e / K)``, a linear
 warm-up over the first K epochs (the rate is set per epoch, as train-central sets it).
+``--extra-train-dir DIR`` (repeatable) adds every image of another synthetic set (``mtf-grasp synth
+--out DIR --seed S``: other objects) to the training split, whose held-out split stays the run's:
+it tells whether more images of the same generator, rather than the model or the labels, would
+raise the held-out figure.
 
 Beside each run's weights it scores an exponential moving average of them updated after
 every step (one per ``--ema`` decay; the averages copy the network's batch-norm statistics).
@@ -40,7 +44,7 @@ Usage::
     python benchmarks/bench_central_loop.py --threads 1 --epochs 40 --seeds 0 1 2 \
         [--variants default persistent-optimizer gaussian-quality] [--ema 0.99 0.995 0.998] [--out DIR]
         [--quality-weight W] [--maps-on-grasps] [--width C] [--residual-blocks N] [--init-seed N]
-        [--warmup-epochs K] [--angle-bins K]
+        [--warmup-epochs K] [--angle-bins K] [--extra-train-dir DIR ...]
         [--run-config FILE|K=V] [--model M] [--lr LR] ...   # train-central's run settings
 """
 
@@ -48,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import functools
 import math
 import statistics
@@ -72,6 +77,7 @@ from mtf_grasp_app.commands.options import (  # noqa: E402
 from mtf_grasp_app.commands.train_central import LR_SCHEDULES, epoch_learning_rate  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
+from mtf_grasp_app.data.preprocess import PreparedArrays  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import save_model  # noqa: E402
 from mtf_grasp_app.grasp.decode import decode_grasps, find_peaks, smooth_maps  # noqa: E402
 from mtf_grasp_app.grasp.geometry import Grasp, GraspArrays, corners_of, grasps_from_corners  # noqa: E402
@@ -234,22 +240,64 @@ def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: fl
         kept.copy_(current)
 
 
+def with_extra_training(train: PreparedArrays, extras: list[PreparedArrays]) -> PreparedArrays:
+    """``train`` followed by every sample of ``extras`` (same image size and crop), in memory."""
+    parts = [train, *extras]
+    for extra in extras:
+        if (extra.image_size, extra.crop_size) != (train.image_size, train.crop_size):
+            raise SystemExit(f"bench_central_loop.py: an extra training set has {extra.image_size} px inputs of "
+                             f"{extra.crop_size} px crops, the run {train.image_size} px of {train.crop_size} px")
+    categories = None
+    if all(part.categories is not None for part in parts):
+        categories = [c for part in parts for c in part.categories]
+    return PreparedArrays(
+        inputs=np.concatenate([np.asarray(part.inputs) for part in parts]),
+        grasps=[g for part in parts for g in part.grasps],
+        sample_ids=[i for part in parts for i in part.sample_ids],
+        object_ids=[i for part in parts for i in part.object_ids],
+        categories=categories,
+        image_size=train.image_size,
+        crop_size=train.crop_size,
+        transforms=np.concatenate([part.transforms for part in parts]),
+    )
+
+
+def extra_training_sets(settings: RunSettings, folders: list[Path], run_source: Path) -> list[PreparedArrays]:
+    """All samples (both splits) of each synthetic set in ``folders``, prepared as the run's data.
+
+    A folder that is the run's own data (``run_source``) is refused: its held-out images would train.
+    """
+    extras = []
+    for folder in folders:
+        extra = load_data(dataclasses.replace(settings.data, data_dir=str(folder)))
+        if Path(extra.source).resolve() == Path(run_source).resolve():
+            raise SystemExit(f"bench_central_loop.py: --extra-train-dir {folder} is the run's own data; "
+                             f"its held-out split would be trained on")
+        extras.append(with_extra_training(extra.train, [extra.test]))
+    return extras
+
+
 def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str, decays: list[float],
               loss_fn: LossFunction = grasp_loss, architecture: dict[str, int] | None = None,
-              init_seed: int | None = None, warmup_epochs: int = 0, angle_bins: int = 6) -> dict:
+              init_seed: int | None = None, warmup_epochs: int = 0, angle_bins: int = 6,
+              extra_train_dirs: list[Path] | None = None) -> dict:
     """One run: per-epoch held-out accuracy of the weights and of each moving average; the final networks.
 
     ``init_seed`` (default: the run's seed) seeds the network's starting weights only;
-    ``warmup_epochs`` > 0 ramps the rate up linearly over that many epochs.
+    ``warmup_epochs`` > 0 ramps the rate up linearly over that many epochs; ``extra_train_dirs``
+    add every image of those synthetic sets to the training split.
     """
     data = load_data(settings.data)
+    training = data.train
+    if extra_train_dirs:
+        training = with_extra_training(data.train, extra_training_sets(settings, extra_train_dirs, data.source))
     train_options = {"augment": settings.augment, "seed": settings.seed, "mirror": settings.augment_mirror}
     if variant == "gaussian-quality":
-        train_set = GaussianQualityDataset(data.train, **train_options)
+        train_set = GaussianQualityDataset(training, **train_options)
     elif variant == "angle-bins":
-        train_set = AngleBinDataset(data.train, bins=angle_bins, **train_options)
+        train_set = AngleBinDataset(training, bins=angle_bins, **train_options)
     else:
-        train_set = GraspDataset(data.train, **train_options)
+        train_set = GraspDataset(training, **train_options)
     test_set = GraspDataset(data.test, augment=False)
     torch.manual_seed(settings.seed if init_seed is None else init_seed)  # train-central's: the run's seed
     if architecture:  # grconvnet-lite resized: the "grconvnet" class at lite's width unless given
@@ -297,7 +345,7 @@ def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str
         row.update({f"ema-{decay:g}": score(average) for decay, average in averages.items()})
         history.append(row)
     return {"history": history, "networks": {"weights": network, **{f"ema-{d:g}": a for d, a in averages.items()}},
-            "crop_size": data.train.crop_size}
+            "crop_size": data.train.crop_size, "training_images": len(training)}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -322,6 +370,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="ramp the rate up linearly over the first K epochs (default 0: none)")
     parser.add_argument("--angle-bins", type=int, default=6,
                         help="the angle-bins variant's number of bins over 180 degrees (default 6)")
+    parser.add_argument("--extra-train-dir", type=Path, action="append", default=[],
+                        help="add every image of this synthetic set to the training split (repeatable)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     parser.add_argument("--out", type=Path, help="write each run's networks as model.pt files here")
     args = parser.parse_args(argv)
@@ -333,6 +383,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error(f"--width and --residual-blocks must be >= 1, got {args.width} and {args.residual_blocks}")
     if "angle-bins" in args.variants and args.out is not None:
         parser.error("--out writes model.pt files that name their model; angle-bins' network has no name: drop --out")
+    missing = [str(folder) for folder in args.extra_train_dir if not folder.is_dir()]
+    if missing:
+        parser.error(f"--extra-train-dir: no such folder: {', '.join(missing)}")
     if args.angle_bins < 1:
         parser.error(f"--angle-bins must be >= 1, got {args.angle_bins}")
     if args.warmup_epochs < 0 or args.warmup_epochs > args.epochs:
@@ -361,14 +414,16 @@ def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int, i
     """Each network of a run as ``folder/NAME/model.pt``, readable by ``mtf-grasp evaluate``.
 
     ``seed`` is the run's (it draws the split ``evaluate --split held-out`` rebuilds); ``init_seed``
-    is the seed of the starting weights, the run's own unless ``--init-seed`` gave another.
+    is the seed of the starting weights, the run's own unless ``--init-seed`` gave another;
+    ``training_images`` counts the training split with any ``--extra-train-dir`` images.
     """
     for name, network in run["networks"].items():
         save_model(folder / name / "model.pt", settings.model, network.state_dict(), settings.image_size,
                    run["crop_size"], standardise_input=settings.standardise_input, dataset=settings.dataset,
                    epochs=epochs, test_accuracy=run["history"][-1][name], split=settings.data.split,
                    test_fraction=settings.data.test_fraction, seed=settings.seed,
-                   init_seed=settings.seed if init_seed is None else init_seed, warmup_epochs=warmup_epochs)
+                   init_seed=settings.seed if init_seed is None else init_seed, warmup_epochs=warmup_epochs,
+                   training_images=run["training_images"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -390,8 +445,10 @@ def main(argv: list[str] | None = None) -> int:
                                  f"not the run's model {settings.model!r}")
             started = time.perf_counter()
             run = train_run(settings, variant, args.epochs, args.lr_schedule, args.ema, loss_fn, architecture,
-                            args.init_seed, args.warmup_epochs, args.angle_bins)
+                            args.init_seed, args.warmup_epochs, args.angle_bins, args.extra_train_dir)
             label = f"{seed} (init {args.init_seed})" if args.init_seed is not None else f"{seed}"
+            if args.extra_train_dir:
+                label += f", {run['training_images']} training images"
             print(describe_run(variant, label, run["history"], time.perf_counter() - started), flush=True)
             for name, value in run["history"][-1].items():
                 finals.setdefault(variant, {}).setdefault(name, []).append(value)
