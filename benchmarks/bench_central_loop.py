@@ -398,15 +398,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def describe_run(variant: str, seed: str, history: list[dict[str, float]], seconds: float) -> str:
-    """One line: the weights' accuracy every 5 epochs, final and over the last 10; the averages' final.
+    """One line: the weights' accuracy every 5 epochs, final and over the last 10 (or all); the averages' final.
 
     ``seed`` is the run's seed as printed, with its start seed when ``--init-seed`` gives one.
     """
     curve = " ".join(f"{100 * row['weights']:.1f}" for row in history[4::5])
-    last10 = statistics.fmean(row["weights"] for row in history[-10:])
+    tail = history[-10:]  # a run of fewer than 10 epochs says over how many it averaged
+    last = statistics.fmean(row["weights"] for row in tail)
     averages = "".join(f"; {name} {100 * value:.1f}%" for name, value in history[-1].items() if name != "weights")
     return (f"{variant} seed {seed}: every 5 epochs {curve}; final {100 * history[-1]['weights']:.1f}%, "
-            f"last 10 {100 * last10:.1f}%{averages} ({seconds:.0f} s)")
+            f"last {len(tail)} {100 * last:.1f}%{averages} ({seconds:.0f} s)")
 
 
 def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int, init_seed: int | None = None,
