@@ -240,13 +240,8 @@ def update_average(average: torch.nn.Module, network: torch.nn.Module, decay: fl
         kept.copy_(current)
 
 
-def with_extra_training(train: PreparedArrays, extras: list[PreparedArrays]) -> PreparedArrays:
-    """``train`` followed by every sample of ``extras`` (same image size and crop), in memory."""
-    parts = [train, *extras]
-    for extra in extras:
-        if (extra.image_size, extra.crop_size) != (train.image_size, train.crop_size):
-            raise SystemExit(f"bench_central_loop.py: an extra training set has {extra.image_size} px inputs of "
-                             f"{extra.crop_size} px crops, the run {train.image_size} px of {train.crop_size} px")
+def concatenated(parts: list[PreparedArrays]) -> PreparedArrays:
+    """The samples of ``parts`` one after the other, in memory (all prepared with one spec)."""
     categories = None
     if all(part.categories is not None for part in parts):
         categories = [c for part in parts for c in part.categories]
@@ -256,25 +251,25 @@ def with_extra_training(train: PreparedArrays, extras: list[PreparedArrays]) -> 
         sample_ids=[i for part in parts for i in part.sample_ids],
         object_ids=[i for part in parts for i in part.object_ids],
         categories=categories,
-        image_size=train.image_size,
-        crop_size=train.crop_size,
+        image_size=parts[0].image_size,
+        crop_size=parts[0].crop_size,
         transforms=np.concatenate([part.transforms for part in parts]),
     )
 
 
-def extra_training_sets(settings: RunSettings, folders: list[Path], run_source: Path) -> list[PreparedArrays]:
-    """All samples (both splits) of each synthetic set in ``folders``, prepared as the run's data.
+def extra_training_parts(settings: RunSettings, folders: list[Path], run_source: Path) -> list[PreparedArrays]:
+    """Both splits of each synthetic set in ``folders``, prepared with the run's spec (so its size and crop).
 
     A folder that is the run's own data (``run_source``) is refused: its held-out images would train.
     """
-    extras = []
+    parts = []
     for folder in folders:
         extra = load_data(dataclasses.replace(settings.data, data_dir=str(folder)))
-        if Path(extra.source).resolve() == Path(run_source).resolve():
+        if extra.source.resolve() == run_source.resolve():
             raise SystemExit(f"bench_central_loop.py: --extra-train-dir {folder} is the run's own data; "
                              f"its held-out split would be trained on")
-        extras.append(with_extra_training(extra.train, [extra.test]))
-    return extras
+        parts += [extra.train, extra.test]
+    return parts
 
 
 def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str, decays: list[float],
@@ -290,7 +285,7 @@ def train_run(settings: RunSettings, variant: str, epochs: int, lr_schedule: str
     data = load_data(settings.data)
     training = data.train
     if extra_train_dirs:
-        training = with_extra_training(data.train, extra_training_sets(settings, extra_train_dirs, data.source))
+        training = concatenated([data.train, *extra_training_parts(settings, extra_train_dirs, data.source)])
     train_options = {"augment": settings.augment, "seed": settings.seed, "mirror": settings.augment_mirror}
     if variant == "gaussian-quality":
         train_set = GaussianQualityDataset(training, **train_options)
