@@ -11,13 +11,22 @@ eight symmetries of the square: the input turned and mirrored, the four output m
 views averaged. The spread across views is how far one split's figure moves with the same model and
 the same images; their mean is what the model knows.
 
+With ``--ensemble`` the checkpoints, which must share one held-out split and input size (models of one
+run seed from different starts, ``bench_central_loop.py --init-seed``), are also scored together at the
+decoder's default blur, for the first k of them, k = 2 … K, two ways: their four output maps averaged
+image by image and decoded once (averaging cos 2θ and sin 2θ is the circular mean of the angles), and
+a vote among the members' own top grasps, taking the one whose centre the averaged quality map
+rates highest (each grasp keeps its member's angle and opening, so two members' peaks a few pixels
+apart do not merge into one between them). It also prints how often any member is right, the most a
+choice among the members' grasps can reach.
+
 Before scoring it checks the view mapping on the first image's own target maps: rendered from the
 turned and mirrored rectangles and mapped back, their angles must equal the original's.
 
 Usage::
 
     python benchmarks/bench_decode.py --checkpoint outputs/central-gl-48-s0 outputs/central-gl-48-s1 \
-        [--data-dir DIR] [--blurs 2,2,1 1,2,1 0,0,1] [--thresholds 0.1 0] [--views]
+        [--data-dir DIR] [--blurs 2,2,1 1,2,1 0,0,1] [--thresholds 0.1 0] [--views] [--ensemble]
 """
 
 from __future__ import annotations
@@ -37,7 +46,8 @@ from mtf_grasp_app.commands.evaluate import recorded_held_out  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset, mirror_sample, rotate_sample  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import load_model  # noqa: E402
-from mtf_grasp_app.grasp.decode import decode_grasps  # noqa: E402
+from mtf_grasp_app.grasp.decode import decode_grasps, smooth_maps  # noqa: E402
+from mtf_grasp_app.grasp.geometry import Grasp  # noqa: E402
 from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
 from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
 from mtf_grasp_app.settings import load_settings  # noqa: E402
@@ -70,9 +80,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--thresholds", type=float, nargs="*", default=[],
                         help=f"also these quality thresholds, at the default blur (the decoder's: {DEFAULT_THRESHOLD})")
     parser.add_argument("--views", action="store_true", help="also score the eight symmetries of the square")
+    parser.add_argument("--ensemble", action="store_true",
+                        help="also score the first k checkpoints' averaged maps, k = 2 ... K (one split and size)")
     args = parser.parse_args(argv)
     if any(not 0 <= t < 1 for t in args.thresholds):
         parser.error(f"--thresholds must lie in [0, 1), got {args.thresholds}")
+    if args.ensemble and len(args.checkpoint) < 2:
+        parser.error("--ensemble needs at least two checkpoints")
     return args
 
 
@@ -142,6 +156,34 @@ def accuracy(maps: np.ndarray, dataset: GraspDataset, blur: tuple[float, float, 
     return 100.0 * successes / len(maps)
 
 
+def quality_at(quality: np.ndarray, grasp: Grasp) -> float:
+    """The quality map's value at a grasp's centre (rounded to a pixel, clamped into the map)."""
+    last = quality.shape[0] - 1
+    return float(quality[min(max(round(grasp.y), 0), last), min(max(round(grasp.x), 0), last)])
+
+
+def ensemble_accuracy(member_maps: np.ndarray, dataset: GraspDataset | _AllImages) -> dict[str, float]:
+    """Accuracy (%) of K models together, from their ``(K, images, 4, S, S)`` maps, at the default decoding.
+
+    ``maps averaged`` decodes the mean of the K maps; ``top grasps voted`` takes, of the members' top
+    grasps, the one at whose centre the mean quality map (blurred as the decoder blurs it) is highest;
+    ``any member right`` counts an image when one member's top grasp succeeds.
+    """
+    counts = {"maps averaged": 0, "top grasps voted": 0, "any member right": 0}
+    for index in range(member_maps.shape[1]):
+        truth = dataset.ground_truth(index)
+        averaged = member_maps[:, index].mean(axis=0)
+        decoded = decode_grasps(averaged)
+        counts["maps averaged"] += bool(decoded) and is_grasp_success(decoded[0], truth)
+        tops = [grasps[0] for grasps in map(decode_grasps, member_maps[:, index]) if grasps]
+        if tops:
+            quality = smooth_maps(averaged)[0]
+            voted = max(tops, key=lambda grasp: quality_at(quality, grasp))  # noqa: B023 (used at once)
+            counts["top grasps voted"] += is_grasp_success(voted, truth)
+            counts["any member right"] += any(is_grasp_success(grasp, truth) for grasp in tops)
+    return {name: 100.0 * count / member_maps.shape[1] for name, count in counts.items()}
+
+
 def describe(blur: tuple[float, float, float], threshold: float) -> str:
     """How a decoding is printed: its blur, and its threshold where it is not the decoder's."""
     text = f"blur {blur[0]:g} / {blur[1]:g} / {blur[2]:g}"
@@ -172,9 +214,19 @@ def main(argv: list[str] | None = None) -> int:
     decodings = [(blur, DEFAULT_THRESHOLD) for blur in args.blurs]
     decodings += [(DEFAULT_BLUR, threshold) for threshold in args.thresholds if threshold != DEFAULT_THRESHOLD]
     table: dict[tuple[str, tuple[float, float, float], float], list[float]] = {}
+    #: Per set, each checkpoint's maps of the stored view, and the set itself, for --ensemble.
+    members: dict[str, list[np.ndarray]] = {}
+    scored: dict[str, _AllImages] = {}
+    first_split: tuple[Path, object] | None = None
     for checkpoint in args.checkpoint:
         model, meta = load_model(checkpoint)
         held_out = dataclasses.replace(load_settings(recorded_held_out(meta)).data, image_size=int(meta["image_size"]))
+        if args.ensemble:
+            if first_split is None:
+                first_split = (checkpoint, held_out)
+            elif held_out != first_split[1]:
+                raise SystemExit(f"--ensemble: {checkpoint} holds out another split or input size than "
+                                 f"{first_split[0]} ({held_out} against {first_split[1]})")
         held_out_set = GraspDataset(load_data(held_out).test)
         check_view_mapping(held_out_set)
         sets = {"held-out": _AllImages([held_out_set])}
@@ -184,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{checkpoint}: {meta['model']}, {meta['image_size']} px")
         for name, dataset in sets.items():
             maps = view_maps(model, dataset, VIEWS if args.views else VIEWS[:1])
+            members.setdefault(name, []).append(maps[0])
+            scored[name] = dataset
             for blur, threshold in decodings:
                 figure = accuracy(maps[0], dataset, blur, threshold)
                 table.setdefault((name, blur, threshold), []).append(figure)
@@ -195,6 +249,13 @@ def main(argv: list[str] | None = None) -> int:
                 averaged = accuracy(maps.mean(axis=0), dataset, DEFAULT_BLUR)
                 print(f"  {name:>14} views (default blur): {shown}; min {min(per_view):.1f}, max {max(per_view):.1f}, "
                       f"mean {statistics.fmean(per_view):.1f} %; maps of the 8 averaged: {averaged:.1f} %")
+    if args.ensemble:
+        for name, dataset in scored.items():
+            for k in range(2, len(members[name]) + 1):
+                figures = ensemble_accuracy(np.asarray(members[name][:k]), dataset)
+                print(f"  {name:>14} ensemble of the first {k}: maps averaged {figures['maps averaged']:.1f} %, "
+                      f"top grasps voted {figures['top grasps voted']:.1f} %, any member right "
+                      f"{figures['any member right']:.1f} %")
     print("mean over the checkpoints:")
     for (name, blur, threshold), figures in table.items():
         print(f"  {name:>14}, {describe(blur, threshold)}: {statistics.fmean(figures):5.1f} % "
