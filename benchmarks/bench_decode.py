@@ -81,7 +81,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help=f"also these quality thresholds, at the default blur (the decoder's: {DEFAULT_THRESHOLD})")
     parser.add_argument("--views", action="store_true", help="also score the eight symmetries of the square")
     parser.add_argument("--ensemble", action="store_true",
-                        help="also score the first k checkpoints' averaged maps, k = 2 ... K (one split and size)")
+                        help="also score the first k checkpoints together, k = 2 ... K (one split and input size)")
     args = parser.parse_args(argv)
     if any(not 0 <= t < 1 for t in args.thresholds):
         parser.error(f"--thresholds must lie in [0, 1), got {args.thresholds}")
@@ -236,8 +236,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{checkpoint}: {meta['model']}, {meta['image_size']} px")
         for name, dataset in sets.items():
             maps = view_maps(model, dataset, VIEWS if args.views else VIEWS[:1])
-            members.setdefault(name, []).append(maps[0])
-            scored[name] = dataset
+            if args.ensemble:
+                members.setdefault(name, []).append(maps[0])
+                scored[name] = dataset
             for blur, threshold in decodings:
                 figure = accuracy(maps[0], dataset, blur, threshold)
                 table.setdefault((name, blur, threshold), []).append(figure)
