@@ -75,6 +75,7 @@ from mtf_grasp_app.commands.options import (  # noqa: E402
     settings_from_args,
 )
 from mtf_grasp_app.commands.train_central import LR_SCHEDULES, epoch_learning_rate  # noqa: E402
+from mtf_grasp_app.commands.train_central import SETTING_FLAGS as TRAIN_CENTRAL_FLAGS  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.data.preprocess import PreparedArrays  # noqa: E402
@@ -93,8 +94,8 @@ from mtf_grasp_app.settings import RunSettings  # noqa: E402
 
 LossFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 VARIANTS = ("default", "persistent-optimizer", "gaussian-quality", "angle-bins")
-SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
-                 "optimizer", "momentum", "standardise-input", "split", "test-fraction", "augment", "augment-mirror")
+#: train-central's options but its one seed: the benchmark runs each of ``--seeds``.
+SETTING_FLAGS = tuple(flag for flag in TRAIN_CENTRAL_FLAGS if flag != "seed")
 # cv2.fillPoly's fixed-point bits, as render_targets fills the same centre thirds
 FILL_SHIFT = 4
 

@@ -233,16 +233,16 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
 
 
 #: Run-config keys the command offers as flags (the rest via --run-config).
-_SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
-                  "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction", "augment",
-                  "augment-mirror")
+SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
+                 "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction", "augment",
+                 "augment-mirror")
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``mtf-grasp train-central``."""
     defaults = CentralSchedule()
     add_run_config_option(parser)
-    add_setting_options(parser, _SETTING_FLAGS)
+    add_setting_options(parser, SETTING_FLAGS)
     parser.add_argument("--epochs", type=int, default=defaults.epochs, help=f"default {defaults.epochs}")
     parser.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=defaults.lr_schedule,
                         help="per-epoch learning rate: cosine decay or constant")
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``mtf-grasp train-central``; prints the per-epoch table and the baselines."""
     use_flower_console()
     configure_threads(args.threads)
-    settings = settings_from_args(args, _SETTING_FLAGS)
+    settings = settings_from_args(args, SETTING_FLAGS)
     schedule = CentralSchedule(epochs=args.epochs, lr_schedule=args.lr_schedule,
                                zoom=None if args.zoom is None else (args.zoom[0], args.zoom[1]))
     result = train_central(settings, schedule, out=args.out)
