@@ -1,13 +1,25 @@
-"""Shared pytest fixtures: where the real sample data lies."""
+"""Shared pytest fixtures: where the real sample data lies; SIGTERM as an interrupt."""
 
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"stopped by {signal.Signals(signum).name}")
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    # A CI runner stops a job with SIGTERM, which ends Python at once and leaves a running test's
+    # SuperLink, SuperNodes or Ray cluster behind; as a KeyboardInterrupt, the test's ``with`` blocks
+    # and fixtures stop them first, as on Ctrl-C.
+    signal.signal(signal.SIGTERM, _interrupt)
 
 
 def shared_data_dir() -> Path:
