@@ -19,17 +19,25 @@ generator's rule, and the best candidate's chance, averaged over the images, is 
 ceiling (it also prints how the best candidate scores against the labels actually drawn). It is
 a lower bound of the image-only ceiling: only whole candidates are tried as predictions.
 
+``--pool-score CSV …`` scores a model's top grasps, the per-image CSVs of ``mtf-grasp evaluate`` on the
+built-in set, against each view's labels plus its object's whole candidate pool (the labels are the drawn
+candidates, moved a little as annotators' rectangles are): how many of the model's failures are grasps the
+generator could have labelled in that view but did not draw. It first checks that every CSV row's verdict
+comes out again against the view's own labels (the rows are matched to the regenerated views by sample id).
+
 Usage::
 
     python benchmarks/bench_oracle.py                          # built-in synthetic set, 32 and 96 px
     python benchmarks/bench_oracle.py --dataset cornell --data-dir ../shared/data/cornell --split all
     python benchmarks/bench_oracle.py --sizes --candidates     # only the image-only ceiling
+    python benchmarks/bench_oracle.py --sizes --pool-score EV/per-image.csv   # a model against whole pools
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import csv
 import dataclasses
 import math
 import sys
@@ -57,6 +65,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sizes", type=int, nargs="*", default=[32, 96], help="model input sizes")
     parser.add_argument("--candidates", action="store_true",
                         help="also the image-only ceiling of the built-in synthetic set (regenerates it in memory)")
+    parser.add_argument("--pool-score", type=Path, nargs="+", default=[], metavar="CSV",
+                        help="score these per-image CSVs of `mtf-grasp evaluate` (built-in set) against whole pools")
     parser.add_argument("--split", choices=("test", "train", "all"), default="all",
                         help="which part of the run's split (default: both, each printed)")
     return parser.parse_args(argv)
@@ -80,8 +90,8 @@ def failure_kind(truths: np.ndarray, size: int) -> str | None:
     return "IoU, other"
 
 
-def candidate_pools(seed: int = 0) -> tuple[list[list[Grasp]], list[np.ndarray]]:
-    """Every view of the built-in synthetic set: its object's whole candidate pool and its positives.
+def candidate_pools(seed: int = 0) -> tuple[list[list[Grasp]], list[np.ndarray], list[str]]:
+    """Every view of the built-in synthetic set: its object's whole candidate pool, its positives, its id.
 
     Generates the views again (:func:`~mtf_grasp_app.data.synthetic.scene.iter_synthetic_views`,
     the same draws as the files), recording what the generator's private ``_view_grasps`` chose
@@ -100,16 +110,17 @@ def candidate_pools(seed: int = 0) -> tuple[list[list[Grasp]], list[np.ndarray]]
         current["pose"] = choose_pose(model, grasps, rng)
         return current["pose"]
 
-    pools, positives = [], []
+    pools, positives, sample_ids = [], [], []
     scene._view_grasps, scene._choose_pose = recording_view_grasps, recording_choose_pose
     try:
         for view in scene.iter_synthetic_views(seed):
             pose = current["pose"]
             pools.append([pose.grasp(g) for g in current["pool"]])
             positives.append(view.positives)
+            sample_ids.append(view.sample_id)
     finally:
         scene._view_grasps, scene._choose_pose = view_grasps, choose_pose
-    return pools, positives
+    return pools, positives, sample_ids
 
 
 def candidate_ceiling(pool: list[Grasp], labelled: np.ndarray, rng: np.random.Generator,
@@ -131,7 +142,7 @@ def candidate_ceiling(pool: list[Grasp], labelled: np.ndarray, rng: np.random.Ge
 
 def print_candidate_ceiling() -> None:
     base = RunSettings().data
-    pools, positives = candidate_pools(seed=0)
+    pools, positives, _ = candidate_pools(seed=0)
     rng = np.random.default_rng(0)
     results = [candidate_ceiling(pool, labelled, rng) for pool, labelled in zip(pools, positives, strict=True)]
     chance = np.array([r[0] for r in results])
@@ -141,6 +152,41 @@ def print_candidate_ceiling() -> None:
     for name, rows in (("test", test), ("train", train), ("all", np.arange(len(pools)))):
         print(f"  {name:>5} {len(rows):>4} images: expected {chance[rows].mean():.1%}, "
               f"against the labels drawn {realised[rows].mean():.1%}")
+
+
+def predicted_grasp(row: dict[str, str]) -> Grasp | None:
+    """The top grasp of one row of evaluate's per-image CSV (original image pixels), or None."""
+    if not row["x"]:
+        return None
+    return Grasp(float(row["x"]), float(row["y"]), math.radians(float(row["angle_deg"])),
+                 float(row["opening"]), float(row["jaw"]))
+
+
+def print_pool_scores(csv_paths: list[Path]) -> None:
+    """Each CSV's top grasps scored against the labels, and against the labels and the whole candidate pools."""
+    pools, positives, sample_ids = candidate_pools(seed=0)
+    view_of = {sample_id: index for index, sample_id in enumerate(sample_ids)}
+    print("top grasps against each view's labels, and against its labels and its whole candidate pool:")
+    for path in csv_paths:
+        with path.open(newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        labelled = pooled = no_grasp = 0
+        for line, row in enumerate(rows, start=2):
+            if row["sample_id"] not in view_of:
+                raise SystemExit(f"{path}:{line}: {row['sample_id']!r} is not a view of the built-in set (seed 0)")
+            view = view_of[row["sample_id"]]
+            grasp = predicted_grasp(row)
+            right = grasp is not None and is_grasp_success(grasp, positives[view])
+            if right != (row["success"] == "1"):
+                raise SystemExit(f"{path}:{line}: the row's verdict ({row['success']}) does not come out again "
+                                 f"against {row['sample_id']}'s labels: not the built-in set's CSV?")
+            corners = np.concatenate([positives[view], np.stack([candidate.corners() for candidate in pools[view]])])
+            labelled += right
+            pooled += grasp is not None and is_grasp_success(grasp, corners)
+            no_grasp += grasp is None
+        count = len(rows)
+        print(f"  {path}: {count} images, right against the labels {labelled} ({labelled / count:.1%}), "
+              f"with the whole pools {pooled} ({pooled / count:.1%}); no grasp found {no_grasp}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"  (images with an opening > {width_scale(size):.0f} px, clipped: {clipped:.1%})")
     if args.candidates:
         print_candidate_ceiling()
+    if args.pool_score:
+        print_pool_scores(args.pool_score)
     return 0
 
 
