@@ -169,7 +169,11 @@ def print_pool_scores(csv_paths: list[Path]) -> None:
     print("top grasps against each view's labels, and against its labels and its whole candidate pool:")
     for path in csv_paths:
         with path.open(newline="") as handle:
-            rows = list(csv.DictReader(handle))
+            reader = csv.DictReader(handle)
+            missing = {"sample_id", "success", "x", "y", "angle_deg", "opening", "jaw"} - set(reader.fieldnames or ())
+            if missing:
+                raise SystemExit(f"{path}: not a per-image CSV of mtf-grasp evaluate (no {', '.join(sorted(missing))})")
+            rows = list(reader)
         labelled = pooled = no_grasp = 0
         for line, row in enumerate(rows, start=2):
             if row["sample_id"] not in view_of:
