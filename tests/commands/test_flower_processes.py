@@ -121,6 +121,7 @@ def test_stop_processes_of_looks_again_after_a_scan_that_missed_a_process(tmp_pa
 
 
 def test_a_stop_signal_becomes_interrupted_and_waits_for_the_cleanup(tmp_path):
+    before = signal.getsignal(signal.SIGTERM)  # the suite's own (tests/conftest.py)
     with pytest.raises(Interrupted) as caught, stop_on_signals():
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(5)  # the handler raises before this ends
@@ -132,7 +133,7 @@ def test_a_stop_signal_becomes_interrupted_and_waits_for_the_cleanup(tmp_path):
             time.sleep(0.2)
             cleaned.append("done")  # not cut short
     assert cleaned == ["done"]
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
 
 
 def test_fix_run_folder_names_the_folder_before_flower_starts(tmp_path, monkeypatch):
