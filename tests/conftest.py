@@ -12,6 +12,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 def _interrupt(signum: int, frame: object) -> None:
+    # Not the commands' Interrupted: tests/strategies run with this file where mtf_grasp_app is absent
+    # (scripts/check-strategies-alone.sh).
     raise KeyboardInterrupt(f"stopped by {signal.Signals(signum).name}")
 
 
