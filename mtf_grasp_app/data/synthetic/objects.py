@@ -31,6 +31,7 @@ __all__ = [
     "Part",
     "RimArc",
     "build_object",
+    "chord",
     "pick",
 ]
 
@@ -178,6 +179,7 @@ class ObjectModel:
     specs: list[GraspSpec]
     grasps: list[Grasp] = field(default_factory=list)  # measured positives, local frame
     rims: list[RimArc | None] = field(default_factory=list)  # each grasp's spec's rim
+    grasp_parts: list[int] = field(default_factory=list)  # each grasp's spec's part (an index of parts)
     scale: float = 1.0  # image pixels per local unit, before each view's small change
 
     def radius(self) -> float:
@@ -185,7 +187,7 @@ class ObjectModel:
         return max(part.radius() for part in self.parts)
 
 
-def _chord(part: Part, point: tuple[float, float], angle: float) -> tuple[float, float] | None:
+def chord(part: Part, point: tuple[float, float], angle: float) -> tuple[float, float] | None:
     """Extent ``(t0, t1)`` of the part's solid along the line through ``point`` at ``angle``.
 
     Sampled every 0.25 px; None when ``point`` is not on the solid.
@@ -212,7 +214,7 @@ def _measure_grasps(model: ObjectModel, rng: np.random.Generator) -> None:
     """
     widest = MAX_OPENING / (model.scale * VIEW_SCALE[1] * (1 + OPENING_JITTER))
     for spec in model.specs:
-        extent = _chord(model.parts[spec.part], spec.point, spec.angle)
+        extent = chord(model.parts[spec.part], spec.point, spec.angle)
         if extent is None:
             continue
         t0, t1 = extent
@@ -224,6 +226,7 @@ def _measure_grasps(model: ObjectModel, rng: np.random.Generator) -> None:
         y = spec.point[1] - mid * math.sin(spec.angle)
         model.grasps.append(Grasp(x, y, spec.angle, opening, spec.jaw))
         model.rims.append(spec.rim)
+        model.grasp_parts.append(spec.part)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -766,5 +769,6 @@ def build_object(category: str, rng: np.random.Generator) -> ObjectModel:
                 keep = np.sort(rng.choice(len(model.grasps), size=14, replace=False))
                 model.grasps = [model.grasps[i] for i in keep]
                 model.rims = [model.rims[i] for i in keep]
+                model.grasp_parts = [model.grasp_parts[i] for i in keep]
             return model
     raise RuntimeError(f"could not build a graspable {category} object")  # pragma: no cover
