@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import json
 from collections import Counter
 from pathlib import Path
 
@@ -38,6 +39,7 @@ from mtf_grasp_app.data.synthetic import (
 )
 from mtf_grasp_app.data.synthetic.objects import build_object
 from mtf_grasp_app.data.synthetic.scene import plan_objects
+from mtf_grasp_app.data.synthetic.writer import read_synthetic_metadata
 from mtf_grasp_app.grasp.geometry import Grasp
 
 SMALL = (2, 3, 2, 2, 2, 2, 3)  # 16 images, every class present
@@ -349,3 +351,24 @@ def test_cli_synth_num_images_into_the_cache(tmp_path: Path, monkeypatch: pytest
     assert main(["synth", "--num-images", "3", "--quiet"]) == 2
     assert "number of images must be in [7, 9900]" in capsys.readouterr().out
     assert main(["synth", "--scale", "0.01", "--quiet"]) == 2  # the cache holds --num-images sizes only
+
+
+def test_metadata_reads_back_what_the_set_was_written_with(small_dataset: Path, tmp_path: Path) -> None:
+    assert read_synthetic_metadata(small_dataset) == (5, list(SMALL), 1)
+    with pytest.raises(ValueError, match=r"synthetic\.json: no such file"):
+        read_synthetic_metadata(tmp_path)
+    path = tmp_path / "synthetic.json"
+    good = json.loads((small_dataset / "synthetic.json").read_text())
+    for key, value, message in [
+        ("seed", "5", "key 'seed' must be an integer"),
+        ("class_counts", [1, 2], "key 'class_counts' must be 7 counts"),
+        ("generator", "mtf_grasp_app.data.synthetic v9", "generator version must be one of"),
+        ("generator", "something else", "key 'generator' must read"),
+    ]:
+        path.write_text(json.dumps({**good, key: value}))
+        with pytest.raises(ValueError, match=message) as caught:
+            read_synthetic_metadata(tmp_path)
+        assert str(path) in str(caught.value)
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="not readable JSON"):
+        read_synthetic_metadata(tmp_path)

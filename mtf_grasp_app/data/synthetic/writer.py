@@ -33,7 +33,7 @@ from mtf_grasp_app.data.synthetic.scene import (
     plan_objects,
 )
 
-__all__ = ["DEFAULT_IMAGES", "ensure_synthetic", "generate_synthetic",
+__all__ = ["DEFAULT_IMAGES", "ensure_synthetic", "generate_synthetic", "read_synthetic_metadata",
            "synthetic_cache_folder"]
 
 logger = logging.getLogger(__name__)
@@ -141,6 +141,42 @@ def _metadata(
         "images": sum(n for _, n in plan),
         "objects": len(plan),
     }
+
+
+def read_synthetic_metadata(folder: Path) -> tuple[int, list[int], int]:
+    """The seed, class counts and generator version a synthetic set was written with (its ``synthetic.json``).
+
+    What :func:`~.scene.iter_synthetic_views` needs to generate the set's views again, in memory.
+
+    Raises
+    ------
+    ValueError
+        Naming the file and what is missing or wrong in it (also when there is no such file).
+    """
+    path = Path(folder) / "synthetic.json"
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file (not a set written by `mtf-grasp synth`)")
+    try:
+        metadata = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not readable JSON ({error})") from None
+    if not isinstance(metadata, dict):
+        raise ValueError(f"{path}: not a JSON object")
+    seed, counts, generator = metadata.get("seed"), metadata.get("class_counts"), metadata.get("generator")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ValueError(f"{path}: key 'seed' must be an integer, got {seed!r}")
+    if (not isinstance(counts, list) or len(counts) != len(PAPER_CLASSES)
+            or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in counts)):
+        raise ValueError(f"{path}: key 'class_counts' must be {len(PAPER_CLASSES)} counts, got {counts!r}")
+    prefix = "mtf_grasp_app.data.synthetic v"
+    if not isinstance(generator, str) or not generator.startswith(prefix) or not generator[len(prefix):].isdigit():
+        raise ValueError(f"{path}: key 'generator' must read '{prefix}N', got {generator!r}")
+    version = int(generator[len(prefix):])
+    try:
+        check_generator_version(version)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+    return seed, counts, version
 
 
 def generate_synthetic(
