@@ -22,15 +22,23 @@ a lower bound of the image-only ceiling: only whole candidates are tried as pred
 ``--pool-score CSV …`` scores a model's top grasps, the per-image CSVs of ``mtf-grasp evaluate`` on the
 built-in set, against each view's labels plus its object's whole candidate pool (the labels are the drawn
 candidates, moved a little as annotators' rectangles are): how many of the model's failures are grasps the
-generator could have labelled in that view but did not draw. It first checks that every CSV row's verdict
-comes out again against the view's own labels (the rows are matched to the regenerated views by sample id).
+generator could have labelled in that view but did not draw; and against those plus every look-alike grasp
+(``synthetic/scene.py::look_alike_grasps``: the candidates slid along the straight part they close across,
+turned around the loop or round rim they cross, where the image shows the part alike), how many are grasps
+the image cannot tell from a candidate. It first checks that every CSV row's verdict comes out again against
+the view's own labels (the rows are matched to the regenerated views by sample id). For scale it scores a
+grasp that ignores the image the same three ways, and it prints how the failures lie to the nearest label of
+their angle (along its closing axis, across its jaw). ``--data-dir DIR`` scores CSVs of another synthetic set
+instead (regenerated from its ``synthetic.json``); ``--draw PNG`` pictures up to 8 top grasps that only a
+look-alike grasp matches.
 
 Usage::
 
     python benchmarks/bench_oracle.py                          # built-in synthetic set, 32 and 96 px
     python benchmarks/bench_oracle.py --dataset cornell --data-dir ../shared/data/cornell --split all
     python benchmarks/bench_oracle.py --sizes --candidates     # only the image-only ceiling
-    python benchmarks/bench_oracle.py --sizes --pool-score EV/per-image.csv   # a model against whole pools
+    python benchmarks/bench_oracle.py --sizes --pool-score EV/per-image.csv   # a model against pools, look-alikes
+    python benchmarks/bench_oracle.py --sizes --data-dir /tmp/synth-val-s11 --pool-score EV-new/per-image.csv
 """
 
 from __future__ import annotations
@@ -40,19 +48,24 @@ import collections
 import csv
 import dataclasses
 import math
+import statistics
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
+from mtf_grasp_app.data.categories import PAPER_CLASS_COUNTS  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.data.splits import image_wise_split  # noqa: E402
+from mtf_grasp_app.data.synthetic.scene import DEFAULT_GENERATOR_VERSION  # noqa: E402
+from mtf_grasp_app.data.synthetic.writer import read_synthetic_metadata  # noqa: E402
 from mtf_grasp_app.grasp.decode import JAW_FRACTION, decode_grasps  # noqa: E402
 from mtf_grasp_app.grasp.geometry import Grasp  # noqa: E402
-from mtf_grasp_app.grasp.metric import angle_difference, is_grasp_success  # noqa: E402
+from mtf_grasp_app.grasp.metric import angle_difference, is_grasp_success, rectangle_iou  # noqa: E402
 from mtf_grasp_app.grasp.targets import render_targets, width_scale  # noqa: E402
 from mtf_grasp_app.grasp.training import oracle_accuracy  # noqa: E402
 from mtf_grasp_app.settings import RunSettings  # noqa: E402
@@ -66,10 +79,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--candidates", action="store_true",
                         help="also the image-only ceiling of the built-in synthetic set (regenerates it in memory)")
     parser.add_argument("--pool-score", type=Path, nargs="+", default=[], metavar="CSV",
-                        help="score these per-image CSVs of `mtf-grasp evaluate` (built-in set) against whole pools")
+                        help="score these per-image CSVs of `mtf-grasp evaluate` against whole pools and every "
+                             "look-alike grasp (the built-in set's, or with --data-dir that synthetic set's)")
+    parser.add_argument("--draw", type=Path, metavar="PNG",
+                        help="with --pool-score: write a picture of up to 8 top grasps only a look-alike grasp matches")
     parser.add_argument("--split", choices=("test", "train", "all"), default="all",
                         help="which part of the run's split (default: both, each printed)")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.draw is not None and not args.pool_score:
+        parser.error("--draw draws what --pool-score scores: give --pool-score CSV too")
+    return args
 
 
 def failure_kind(truths: np.ndarray, size: int) -> str | None:
@@ -90,12 +109,24 @@ def failure_kind(truths: np.ndarray, size: int) -> str | None:
     return "IoU, other"
 
 
-def candidate_pools(seed: int = 0) -> tuple[list[list[Grasp]], list[np.ndarray], list[str]]:
-    """Every view of the built-in synthetic set: its object's whole candidate pool, its positives, its id.
+@dataclasses.dataclass(frozen=True)
+class ViewPool:
+    """One regenerated view of a synthetic set: its labels and what it could have labelled, in image pixels."""
+
+    sample_id: str
+    description: str  # the object's, as in z.txt
+    positives: np.ndarray  # (k, 4, 2): the view's labels, as in its cpos.txt
+    pool: list[Grasp]  # its object's whole candidate pool
+    look_alikes: list[Grasp]  # grasps the image cannot tell from a candidate (scene.look_alike_grasps)
+
+
+def candidate_pools(seed: int = 0, class_counts: Sequence[int] = PAPER_CLASS_COUNTS,
+                    version: int = DEFAULT_GENERATOR_VERSION) -> list[ViewPool]:
+    """Every view of a synthetic set (default: the built-in one), with its objects' pools and look-alike grasps.
 
     Generates the views again (:func:`~mtf_grasp_app.data.synthetic.scene.iter_synthetic_views`,
-    the same draws as the files), recording what the generator's private ``_view_grasps`` chose
-    from and the pose ``_choose_pose`` placed the object with.
+    the same draws as the files), recording the object the generator's private ``_view_grasps``
+    chose from and the pose ``_choose_pose`` placed it with.
     """
     from mtf_grasp_app.data.synthetic import scene
 
@@ -103,24 +134,24 @@ def candidate_pools(seed: int = 0) -> tuple[list[list[Grasp]], list[np.ndarray],
     view_grasps, choose_pose = scene._view_grasps, scene._choose_pose
 
     def recording_view_grasps(model, rng):  # noqa: ANN001, ANN202 - the generator's private signature
-        current["pool"] = list(model.grasps)
+        current["model"] = model
         return view_grasps(model, rng)
 
     def recording_choose_pose(model, grasps, rng):  # noqa: ANN001, ANN202
         current["pose"] = choose_pose(model, grasps, rng)
         return current["pose"]
 
-    pools, positives, sample_ids = [], [], []
+    views = []
     scene._view_grasps, scene._choose_pose = recording_view_grasps, recording_choose_pose
     try:
-        for view in scene.iter_synthetic_views(seed):
-            pose = current["pose"]
-            pools.append([pose.grasp(g) for g in current["pool"]])
-            positives.append(view.positives)
-            sample_ids.append(view.sample_id)
+        for view in scene.iter_synthetic_views(seed, class_counts, version):
+            pose, model = current["pose"], current["model"]
+            views.append(ViewPool(view.sample_id, view.description, view.positives,
+                                  [pose.grasp(g) for g in model.grasps],
+                                  [pose.grasp(g) for g in scene.look_alike_grasps(model)]))
     finally:
         scene._view_grasps, scene._choose_pose = view_grasps, choose_pose
-    return pools, positives, sample_ids
+    return views
 
 
 def candidate_ceiling(pool: list[Grasp], labelled: np.ndarray, rng: np.random.Generator,
@@ -142,14 +173,14 @@ def candidate_ceiling(pool: list[Grasp], labelled: np.ndarray, rng: np.random.Ge
 
 def print_candidate_ceiling() -> None:
     base = RunSettings().data
-    pools, positives, _ = candidate_pools(seed=0)
+    views = candidate_pools(seed=0)
     rng = np.random.default_rng(0)
-    results = [candidate_ceiling(pool, labelled, rng) for pool, labelled in zip(pools, positives, strict=True)]
+    results = [candidate_ceiling(view.pool, view.positives, rng) for view in views]
     chance = np.array([r[0] for r in results])
     realised = np.array([r[1] for r in results], dtype=float)
-    train, test = image_wise_split(len(pools), base.test_fraction, base.seed)
+    train, test = image_wise_split(len(views), base.test_fraction, base.seed)
     print("image-only ceiling (best candidate of the object's pool, the labelled subset unknown):")
-    for name, rows in (("test", test), ("train", train), ("all", np.arange(len(pools)))):
+    for name, rows in (("test", test), ("train", train), ("all", np.arange(len(views)))):
         print(f"  {name:>5} {len(rows):>4} images: expected {chance[rows].mean():.1%}, "
               f"against the labels drawn {realised[rows].mean():.1%}")
 
@@ -162,11 +193,123 @@ def predicted_grasp(row: dict[str, str]) -> Grasp | None:
                  float(row["opening"]), float(row["jaw"]))
 
 
-def print_pool_scores(csv_paths: list[Path]) -> None:
-    """Each CSV's top grasps scored against the labels, and against the labels and the whole candidate pools."""
-    pools, positives, sample_ids = candidate_pools(seed=0)
-    view_of = {sample_id: index for index, sample_id in enumerate(sample_ids)}
-    print("top grasps against each view's labels, and against its labels and its whole candidate pool:")
+def _corners(grasps: list[Grasp]) -> np.ndarray:
+    return np.stack([g.corners() for g in grasps]) if grasps else np.zeros((0, 4, 2))
+
+
+FIXED_SCORES = ("labels", "pools", "look-alikes")
+
+
+def fixed_grasp_scores(view: ViewPool) -> collections.Counter[str]:
+    """How a grasp that ignores the image scores on one view under each labelling, for scale.
+
+    Horizontal, at the mean centre of the view's labels (about where the crop centres), opening their median.
+    """
+    labels = [Grasp.from_corners(corners) for corners in view.positives]
+    opening = float(np.median([g.length for g in labels]))
+    grasp = Grasp(float(np.mean([g.x for g in labels])), float(np.mean([g.y for g in labels])), 0.0, opening,
+                  JAW_FRACTION * opening)
+    with_pool = np.concatenate([view.positives, _corners(view.pool)])
+    return collections.Counter({
+        "labels": is_grasp_success(grasp, view.positives),
+        "pools": is_grasp_success(grasp, with_pool),
+        "look-alikes": is_grasp_success(grasp, np.concatenate([with_pool, _corners(view.look_alikes)])),
+    })
+
+
+#: Colours of --draw (BGR): labels, look-alike grasps, the model's top grasp.
+_LABEL_BGR, _LOOK_ALIKE_BGR, _TOP_BGR = (0, 200, 0), (255, 160, 0), (0, 0, 230)
+
+
+def draw_look_alike_hit(rgb_path: Path, view: ViewPool, grasp: Grasp, side: int = 224) -> np.ndarray:
+    """A ``side`` px square of the image around ``grasp``: labels green, look-alikes blue, the grasp red."""
+    import cv2
+
+    image = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise SystemExit(f"--draw: cannot read {rgb_path}")
+    for corners in _corners(view.look_alikes):
+        cv2.polylines(image, [np.round(corners).astype(np.int32)], True, _LOOK_ALIKE_BGR, 1, cv2.LINE_AA)
+    for corners in view.positives:
+        cv2.polylines(image, [np.round(corners).astype(np.int32)], True, _LABEL_BGR, 2, cv2.LINE_AA)
+    cv2.polylines(image, [np.round(grasp.corners()).astype(np.int32)], True, _TOP_BGR, 2, cv2.LINE_AA)
+    padded = cv2.copyMakeBorder(image, side, side, side, side, cv2.BORDER_CONSTANT)
+    x, y = int(round(grasp.x)) + side // 2, int(round(grasp.y)) + side // 2
+    tile = np.ascontiguousarray(padded[y:y + side, x:x + side])
+    cv2.putText(tile, f"{view.sample_id} {view.description}"[:30], (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    return tile
+
+
+def write_montage(tiles: list[np.ndarray], path: Path, columns: int = 4) -> None:
+    """The tiles in rows of ``columns`` (the last row filled with black), as one PNG."""
+    import cv2
+
+    if not tiles:
+        print(f"--draw: no top grasp that only a look-alike grasp matches; {path} not written")
+        return
+    blank = np.zeros_like(tiles[0])
+    rows = [tiles[i:i + columns] for i in range(0, len(tiles), columns)]
+    rows[-1] = rows[-1] + [blank] * (columns - len(rows[-1]))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.vstack([np.hstack(row) for row in rows]))
+    print(f"--draw: wrote {path} ({len(tiles)} top grasps that only a look-alike grasp matches)")
+
+
+def slide_from_label(grasp: Grasp, labels: np.ndarray) -> tuple[float, float, float] | None:
+    """How a failed top grasp lies to the label within 30° of its angle that it overlaps most.
+
+    Returns the IoU and the centres' offset along the label's closing axis (a fraction of its
+    opening) and across it (a fraction of its jaw); None when no label is within 30°.
+    """
+    best: tuple[float, Grasp] | None = None
+    for corners in labels:
+        label = Grasp.from_corners(corners)
+        if angle_difference(grasp.angle, label.angle) <= math.radians(30):
+            iou = rectangle_iou(grasp, corners)
+            if best is None or iou > best[0]:
+                best = (iou, label)
+    if best is None:
+        return None
+    iou, label = best
+    dx, dy = grasp.x - label.x, grasp.y - label.y
+    along = abs(dx * math.cos(label.angle) - dy * math.sin(label.angle))
+    across = abs(dx * math.sin(label.angle) + dy * math.cos(label.angle))
+    return iou, along / label.length, across / label.width
+
+
+def print_slides(slides: list[tuple[float, float, float]], failures_with_grasp: int) -> None:
+    """One line: how the failures with a grasp lie to the nearest label of their angle (medians)."""
+    if not slides:
+        print(f"    of {failures_with_grasp} failures with a grasp, none within 30° of a label")
+        return
+    iou, along, across = (statistics.median(values) for values in zip(*slides, strict=True))
+    print(f"    of {failures_with_grasp} failures with a grasp, {len(slides)} within 30° of a label; to the one of "
+          f"those they overlap most, medians: IoU {iou:.2f}, off along its closing axis {along:.2f} of its opening, "
+          f"across it {across:.2f} of its jaw")
+
+
+def print_pool_scores(csv_paths: list[Path], data_dir: str = "", draw: Path | None = None,
+                      draw_count: int = 8) -> None:
+    """Each CSV's top grasps scored against the labels, the labels and whole pools, and every look-alike too.
+
+    The CSVs are of the built-in set, or of the synthetic set in ``data_dir`` (regenerated from its
+    ``synthetic.json``). With ``draw``, a picture of the first ``draw_count`` top grasps that match a
+    look-alike grasp but neither a label nor a candidate.
+    """
+    tiles: list[np.ndarray] = []
+    slides: list[tuple[float, float, float]] = []  # of the failures with a grasp near a label's angle
+    unmatched = 0  # failures with a grasp, none within the angle
+    seed, class_counts, version = 0, PAPER_CLASS_COUNTS, DEFAULT_GENERATOR_VERSION
+    try:
+        if data_dir:
+            seed, class_counts, version = read_synthetic_metadata(Path(data_dir))
+    except ValueError as error:
+        raise SystemExit(f"--pool-score: {error}") from None
+    name = data_dir or "the built-in set"
+    views = {view.sample_id: view for view in candidate_pools(seed, class_counts, version)}
+    print(f"top grasps against each view's labels; with its object's whole candidate pool; and with every "
+          f"look-alike grasp too ({name}: seed {seed}, generator version {version}, {len(views)} images):")
     for path in csv_paths:
         with path.open(newline="") as handle:
             reader = csv.DictReader(handle)
@@ -174,23 +317,48 @@ def print_pool_scores(csv_paths: list[Path]) -> None:
             if missing:
                 raise SystemExit(f"{path}: not a per-image CSV of mtf-grasp evaluate (no {', '.join(sorted(missing))})")
             rows = list(reader)
-        labelled = pooled = no_grasp = 0
+        labelled = pooled = look_alike = no_grasp = slid_here = 0
+        fixed = collections.Counter()
         for line, row in enumerate(rows, start=2):
-            if row["sample_id"] not in view_of:
-                raise SystemExit(f"{path}:{line}: {row['sample_id']!r} is not a view of the built-in set (seed 0)")
-            view = view_of[row["sample_id"]]
+            if row["sample_id"] not in views:
+                raise SystemExit(f"{path}:{line}: {row['sample_id']!r} is not a view of {name} (seed {seed})")
+            view = views[row["sample_id"]]
             grasp = predicted_grasp(row)
-            right = grasp is not None and is_grasp_success(grasp, positives[view])
+            right = grasp is not None and is_grasp_success(grasp, view.positives)
             if right != (row["success"] == "1"):
                 raise SystemExit(f"{path}:{line}: the row's verdict ({row['success']}) does not come out again "
-                                 f"against {row['sample_id']}'s labels: not the built-in set's CSV?")
-            corners = np.concatenate([positives[view], np.stack([candidate.corners() for candidate in pools[view]])])
+                                 f"against {row['sample_id']}'s labels: not a CSV of {name}?")
+            with_pool = np.concatenate([view.positives, _corners(view.pool)])
+            in_pool = grasp is not None and is_grasp_success(grasp, with_pool)
+            with_look_alikes = np.concatenate([with_pool, _corners(view.look_alikes)])
+            like = grasp is not None and is_grasp_success(grasp, with_look_alikes)
             labelled += right
-            pooled += grasp is not None and is_grasp_success(grasp, corners)
+            pooled += in_pool
+            look_alike += like
+            if draw is not None and like and not in_pool and len(tiles) < draw_count:
+                tiles.append(draw_look_alike_hit(Path(row["file"]), view, grasp))
             no_grasp += grasp is None
+            fixed += fixed_grasp_scores(view)
+            if grasp is not None and not right:
+                slide = slide_from_label(grasp, view.positives)
+                if slide is None:
+                    unmatched += 1
+                else:
+                    slides.append(slide)
+                    slid_here += 1
         count = len(rows)
         print(f"  {path}: {count} images, right against the labels {labelled} ({labelled / count:.1%}), "
-              f"with the whole pools {pooled} ({pooled / count:.1%}); no grasp found {no_grasp}")
+              f"with the whole pools {pooled} ({pooled / count:.1%}), with every look-alike grasp {look_alike} "
+              f"({look_alike / count:.1%}); no grasp found {no_grasp}")
+        print("    a fixed grasp on the same images (horizontal, at the labels' mean centre, their median opening): "
+              + ", ".join(f"{labelling} {fixed[labelling]} ({fixed[labelling] / count:.1%})"
+                          for labelling in FIXED_SCORES))
+        print_slides(slides[len(slides) - slid_here:], count - labelled - no_grasp)
+    if len(csv_paths) > 1:
+        print("  all the CSVs together:")
+        print_slides(slides, len(slides) + unmatched)
+    if draw is not None:
+        write_montage(tiles, draw)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -214,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.candidates:
         print_candidate_ceiling()
     if args.pool_score:
-        print_pool_scores(args.pool_score)
+        print_pool_scores(args.pool_score, args.data_dir, args.draw)
     return 0
 
 
