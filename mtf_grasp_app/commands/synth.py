@@ -38,8 +38,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--generator-version", type=int, choices=GENERATOR_VERSIONS,
                         default=DEFAULT_GENERATOR_VERSION,
                         help=f"label version (default {DEFAULT_GENERATOR_VERSION}); 2: the same images with "
-                             "every round rim labelled all around (docs/pipeline.md); runs read a version-2 "
-                             "set through run config 'data-dir', the built-in set is version 1")
+                             "every round rim labelled all around; 3: with every look-alike grasp labelled "
+                             "(docs/pipeline.md); runs read such a set through run config 'data-dir', the "
+                             "built-in set is version 1")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mtf_grasp_app.data.categories import PAPER_CLASSES
+from mtf_grasp_app.data.synthetic import MAX_OPENING, iter_synthetic_views
 from mtf_grasp_app.data.synthetic.objects import GraspSpec, ObjectModel, Part, RimArc, build_object, chord
 from mtf_grasp_app.data.synthetic.scene import _rim_copies, look_alike_grasps
 from mtf_grasp_app.grasp.geometry import Grasp
@@ -108,3 +109,25 @@ def test_look_alikes_draw_nothing_from_the_generator() -> None:
     look_alike_grasps(model)
     assert rng.bit_generator.state == state
     assert look_alike_grasps(model) == look_alike_grasps(model)
+
+
+def test_version_3_keeps_version_1s_images_and_adds_the_look_alikes_inside_the_image() -> None:
+    tools = (0, 6, 0, 0, 0, 0, 0)  # hammers, pens, scissors, staplers and screwdrivers: straight parts and loops
+    views_with_copies = 0
+    pairs = zip(iter_synthetic_views(seed=4, class_counts=tools, version=1),
+                iter_synthetic_views(seed=4, class_counts=tools, version=3), strict=True)
+    for old, new in pairs:
+        np.testing.assert_array_equal(new.rgb, old.rgb)
+        np.testing.assert_array_equal(new.depth, old.depth)
+        np.testing.assert_array_equal(new.negatives, old.negatives)
+        np.testing.assert_array_equal(new.positives[: len(old.positives)], old.positives)
+        extra = new.positives[len(old.positives):]
+        views_with_copies += bool(len(extra))
+        rows, cols = new.mask.shape
+        for corners in extra:
+            assert (corners[:, 0] >= 0).all() and (corners[:, 0] < cols).all()
+            assert (corners[:, 1] >= 0).all() and (corners[:, 1] < rows).all()
+            grasp = Grasp.from_corners(corners)
+            assert new.mask[int(round(grasp.y)), int(round(grasp.x))], new.description
+            assert grasp.length <= MAX_OPENING
+    assert views_with_copies >= 4

@@ -86,11 +86,11 @@ def test_rim_copies_stay_on_the_arc_and_skip_other_grasps() -> None:
 
 
 def test_version_is_checked_and_names_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    assert GENERATOR_VERSIONS == (1, 2)
+    assert GENERATOR_VERSIONS == (1, 2, 3)
     assert synthetic_cache_folder(3, root=tmp_path, version=2) == tmp_path / "synthetic-v2-seed3"
     assert synthetic_cache_folder(3, root=tmp_path) == tmp_path / "synthetic-v1-seed3"
-    with pytest.raises(ValueError, match=r"version must be one of \(1, 2\), got 3"):
-        synthetic_cache_folder(0, version=3)
+    with pytest.raises(ValueError, match=r"version must be one of \(1, 2, 3\), got 4"):
+        synthetic_cache_folder(0, version=4)
     with pytest.raises(ValueError, match="version"):
         generate_synthetic(tmp_path / "bad", class_counts=(1,) * 7, progress=False, version=0)
     assert not (tmp_path / "bad").exists()
@@ -107,4 +107,4 @@ def test_cli_synth_writes_version_2(tmp_path: Path) -> None:
     positives, _ = read_rectangles(next((tmp_path / "v2").glob("01/pcd*cpos.txt")))
     assert len(positives) >= 3
     with pytest.raises(SystemExit):
-        main(["synth", "--out", str(tmp_path / "v3"), "--generator-version", "3"])
+        main(["synth", "--out", str(tmp_path / "v4"), "--generator-version", "4"])

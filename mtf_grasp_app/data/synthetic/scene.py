@@ -53,8 +53,10 @@ __all__ = [
 IMAGE_SHAPE = (480, 640)
 
 #: Versions of the generated labels: 1, the default (every run's built-in set); 2, the same images
-#: with every round rim labelled all around (:func:`_rim_copies`; docs/pipeline.md, "Generator version 2").
-GENERATOR_VERSIONS = (1, 2)
+#: with every round rim labelled all around (:func:`_rim_copies`; docs/pipeline.md, "Generator version 2");
+#: 3, the same images with every look-alike grasp labelled (:func:`look_alike_grasps`; docs/pipeline.md,
+#: "Generator version 3").
+GENERATOR_VERSIONS = (1, 2, 3)
 #: The version a set is generated with unless one is named; a new version whenever the generated
 #: bytes change, part of the cache folder's name and of ``synthetic.json``.
 DEFAULT_GENERATOR_VERSION = 1
@@ -447,6 +449,14 @@ def look_alike_grasps(model: ObjectModel) -> list[Grasp]:
     return copies
 
 
+def _inside_image(grasp: Grasp) -> bool:
+    """Whether every corner of an image-frame grasp lies in the image (as every written rectangle must)."""
+    corners = grasp.corners()
+    rows, cols = IMAGE_SHAPE
+    return bool((corners[:, 0] >= 0).all() and (corners[:, 0] < cols).all()
+                and (corners[:, 1] >= 0).all() and (corners[:, 1] < rows).all())
+
+
 def _opening_per_chord(part: Part, grasp: Grasp) -> float:
     """The generator's margin of one candidate: its opening over the part's chord under it."""
     extent = chord(part, (grasp.x, grasp.y), grasp.angle)
@@ -730,7 +740,8 @@ def render_view(
     """Render one view of ``model`` on a table of colour ``texture``.
 
     ``version`` is the generator's (:data:`GENERATOR_VERSIONS`): 2 adds the rim copies of
-    :func:`_rim_copies` to the positives; the images and every other rectangle are version 1's.
+    :func:`_rim_copies` to the positives, 3 the object's :func:`look_alike_grasps` that lie inside the
+    image instead; the images and every other rectangle are version 1's.
 
     Returns
     -------
@@ -740,9 +751,11 @@ def render_view(
     """
     positives, negatives, rims = _view_grasps(model, rng)
     pose = _choose_pose(model, positives + negatives, rng)
-    if version >= 2:
-        # after the pose, and drawing nothing: version 2's images are version 1's
+    # after the pose, and drawing nothing: version 2's and 3's images are version 1's
+    if version == 2:
         positives = positives + _rim_copies(positives, rims)
+    elif version >= 3:
+        positives = positives + [g for g in look_alike_grasps(model) if _inside_image(pose.grasp(g))]
     footprint = _footprint(model, pose)
     depth = _depth_image(footprint, rng)
     mask = np.zeros(IMAGE_SHAPE, dtype=bool)

@@ -203,7 +203,8 @@ def generate_synthetic(
     progress : bool
         Show a progress bar on stderr.
     version : int
-        Generator version (:data:`~.scene.GENERATOR_VERSIONS`): 2 labels round rims all around.
+        Generator version (:data:`~.scene.GENERATOR_VERSIONS`): 2 labels round rims all around, 3 every
+        look-alike grasp.
 
     Returns
     -------
