@@ -412,7 +412,7 @@ _ACROSS_TOLERANCE = 0.25
 
 
 def look_alike_grasps(model: ObjectModel) -> list[Grasp]:
-    """Grasps the image cannot tell from the object's candidates, in the local frame (none of them).
+    """Grasps the image cannot tell from the object's candidates, in its local frame (some on a candidate).
 
     The generator draws an object's candidates at random places along a part the image shows
     alike everywhere; a model that grasps between two of them is as right as one on them. Three
@@ -422,7 +422,7 @@ def look_alike_grasps(model: ObjectModel) -> list[Grasp]:
       closing across it gets grasps slid along its axis between its outermost two, each with
       the nearest candidate's angle and jaw and an opening of the part's chord there times that
       candidate's opening over its chord;
-    * around a loop (a ring part off a circular rim: scissors loops, glasses lenses): the first
+    * around a loop (a ring part off a circular rim: scissors loops, glasses lenses, a mug's handle): the first
       candidate's grasp turned along the loop's ellipse, at its fraction of the radii, over the
       smallest arc that holds every candidate of the loop, closing radially as the generator's
       own do;
