@@ -5,10 +5,12 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
 from mtf_grasp_app.data.loading import DataSpec
+from mtf_grasp_app.data.synthetic import MAX_OPENING, SyntheticView
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.targets import render_targets
 from mtf_grasp_app.settings import RunSettings
@@ -42,3 +44,14 @@ class FixedMaps(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.maps[None].expand(len(x), -1, -1, -1)
+
+
+def assert_labels_drawable_on_the_object(view: SyntheticView, labels: np.ndarray) -> None:
+    """Every rectangle of ``labels`` ``(k, 4, 2)``: in the view's image, centred on its object, within the gripper."""
+    rows, cols = view.mask.shape
+    for corners in labels:
+        assert (corners[:, 0] >= 0).all() and (corners[:, 0] < cols).all(), view.sample_id
+        assert (corners[:, 1] >= 0).all() and (corners[:, 1] < rows).all(), view.sample_id
+        grasp = Grasp.from_corners(corners)
+        assert view.mask[int(round(grasp.y)), int(round(grasp.x))], view.description
+        assert grasp.length <= MAX_OPENING

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from mtf_grasp_app.data.categories import PAPER_CLASSES
-from mtf_grasp_app.data.synthetic import MAX_OPENING, iter_synthetic_views
+from mtf_grasp_app.data.synthetic import iter_synthetic_views
 from mtf_grasp_app.data.synthetic.objects import GraspSpec, ObjectModel, Part, RimArc, build_object, chord
 from mtf_grasp_app.data.synthetic.scene import _rim_copies, look_alike_grasps
 from mtf_grasp_app.grasp.geometry import Grasp
+from tests.helpers import assert_labels_drawable_on_the_object
 
 GREY = (0.5, 0.5, 0.5)
 
@@ -123,11 +124,5 @@ def test_version_3_keeps_version_1s_images_and_adds_the_look_alikes_inside_the_i
         np.testing.assert_array_equal(new.positives[: len(old.positives)], old.positives)
         extra = new.positives[len(old.positives):]
         views_with_copies += bool(len(extra))
-        rows, cols = new.mask.shape
-        for corners in extra:
-            assert (corners[:, 0] >= 0).all() and (corners[:, 0] < cols).all()
-            assert (corners[:, 1] >= 0).all() and (corners[:, 1] < rows).all()
-            grasp = Grasp.from_corners(corners)
-            assert new.mask[int(round(grasp.y)), int(round(grasp.x))], new.description
-            assert grasp.length <= MAX_OPENING
+        assert_labels_drawable_on_the_object(new, extra)
     assert views_with_copies >= 4

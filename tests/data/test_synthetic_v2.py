@@ -12,7 +12,6 @@ from mtf_grasp_app.commands import main
 from mtf_grasp_app.data.cornell import read_rectangles
 from mtf_grasp_app.data.synthetic import (
     GENERATOR_VERSIONS,
-    MAX_OPENING,
     ensure_synthetic,
     generate_synthetic,
     iter_synthetic_views,
@@ -22,6 +21,7 @@ from mtf_grasp_app.data.synthetic import (
 from mtf_grasp_app.data.synthetic.objects import RimArc
 from mtf_grasp_app.data.synthetic.scene import _rim_copies
 from mtf_grasp_app.grasp.geometry import Grasp
+from tests.helpers import assert_labels_drawable_on_the_object
 
 KITCHEN = (0, 0, 0, 14, 0, 0, 0)  # mugs, cups, pans, spoons and bowls only
 ROUND_RIMS = ("bowl", "mug", "cup", "pan")
@@ -43,13 +43,7 @@ def test_version_2_keeps_version_1s_images_and_adds_rim_labels_only() -> None:
         if len(extra):
             views_with_copies += 1
             assert old.description.endswith(ROUND_RIMS), old.description
-            rows, cols = new.mask.shape
-            for corners in extra:
-                assert (corners[:, 0] >= 0).all() and (corners[:, 0] < cols).all()
-                assert (corners[:, 1] >= 0).all() and (corners[:, 1] < rows).all()
-                grasp = Grasp.from_corners(corners)
-                assert new.mask[int(round(grasp.y)), int(round(grasp.x))], new.description
-                assert grasp.length <= MAX_OPENING
+            assert_labels_drawable_on_the_object(new, extra)
         elif old.description.endswith("bowl"):
             pytest.fail(f"a bowl view without rim copies: {old.sample_id}")
     assert views_with_copies >= 3
