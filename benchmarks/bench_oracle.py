@@ -47,6 +47,7 @@ import argparse
 import collections
 import csv
 import dataclasses
+import functools
 import math
 import statistics
 import sys
@@ -109,6 +110,10 @@ def failure_kind(truths: np.ndarray, size: int) -> str | None:
     return "IoU, other"
 
 
+def _corners(grasps: list[Grasp]) -> np.ndarray:
+    return np.stack([g.corners() for g in grasps]) if grasps else np.zeros((0, 4, 2))
+
+
 @dataclasses.dataclass(frozen=True)
 class ViewPool:
     """One regenerated view of a synthetic set: its labels and what it could have labelled, in image pixels."""
@@ -118,6 +123,12 @@ class ViewPool:
     positives: np.ndarray  # (k, 4, 2): the view's labels, as in its cpos.txt
     pool: list[Grasp]  # its object's whole candidate pool
     look_alikes: list[Grasp]  # grasps the image cannot tell from a candidate (scene.look_alike_grasps)
+
+    @functools.cached_property
+    def labellings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Corners ``(k, 4, 2)`` of :data:`LABELLINGS`: the labels, with the pool, with the look-alikes too."""
+        with_pool = np.concatenate([self.positives, _corners(self.pool)])
+        return self.positives, with_pool, np.concatenate([with_pool, _corners(self.look_alikes)])
 
 
 def candidate_pools(seed: int = 0, class_counts: Sequence[int] = PAPER_CLASS_COUNTS,
@@ -193,28 +204,29 @@ def predicted_grasp(row: dict[str, str]) -> Grasp | None:
                  float(row["opening"]), float(row["jaw"]))
 
 
-def _corners(grasps: list[Grasp]) -> np.ndarray:
-    return np.stack([g.corners() for g in grasps]) if grasps else np.zeros((0, 4, 2))
+#: The three labellings a top grasp is scored against, in :attr:`ViewPool.labellings` order.
+LABELLINGS = ("labels", "pools", "look-alikes")
 
 
-FIXED_SCORES = ("labels", "pools", "look-alikes")
+def labelling_hits(grasp: Grasp | None, view: ViewPool) -> collections.Counter[str]:
+    """Whether ``grasp`` succeeds against each of the view's :data:`LABELLINGS` (none when there is no grasp)."""
+    if grasp is None:
+        return collections.Counter()
+    return collections.Counter({name: is_grasp_success(grasp, corners)
+                                for name, corners in zip(LABELLINGS, view.labellings, strict=True)})
 
 
-def fixed_grasp_scores(view: ViewPool) -> collections.Counter[str]:
-    """How a grasp that ignores the image scores on one view under each labelling, for scale.
-
-    Horizontal, at the mean centre of the view's labels (about where the crop centres), opening their median.
-    """
+def fixed_grasp(view: ViewPool) -> Grasp:
+    """A grasp that ignores the image, for scale: horizontal, at the mean centre of the view's labels (about
+    where the crop centres), opening their median."""
     labels = [Grasp.from_corners(corners) for corners in view.positives]
     opening = float(np.median([g.length for g in labels]))
-    grasp = Grasp(float(np.mean([g.x for g in labels])), float(np.mean([g.y for g in labels])), 0.0, opening,
-                  JAW_FRACTION * opening)
-    with_pool = np.concatenate([view.positives, _corners(view.pool)])
-    return collections.Counter({
-        "labels": is_grasp_success(grasp, view.positives),
-        "pools": is_grasp_success(grasp, with_pool),
-        "look-alikes": is_grasp_success(grasp, np.concatenate([with_pool, _corners(view.look_alikes)])),
-    })
+    return Grasp(float(np.mean([g.x for g in labels])), float(np.mean([g.y for g in labels])), 0.0, opening,
+                 JAW_FRACTION * opening)
+
+
+def _shares(counts: collections.Counter[str], count: int) -> str:
+    return ", ".join(f"{name} {counts[name]} ({counts[name] / count:.1%})" for name in LABELLINGS)
 
 
 #: Colours of --draw (BGR): labels, look-alike grasps, the model's top grasp.
@@ -298,8 +310,6 @@ def print_pool_scores(csv_paths: list[Path], data_dir: str = "", draw: Path | No
     look-alike grasp but neither a label nor a candidate.
     """
     tiles: list[np.ndarray] = []
-    slides: list[tuple[float, float, float]] = []  # of the failures with a grasp near a label's angle
-    unmatched = 0  # failures with a grasp, none within the angle
     seed, class_counts, version = 0, PAPER_CLASS_COUNTS, DEFAULT_GENERATOR_VERSION
     try:
         if data_dir:
@@ -310,6 +320,9 @@ def print_pool_scores(csv_paths: list[Path], data_dir: str = "", draw: Path | No
     views = {view.sample_id: view for view in candidate_pools(seed, class_counts, version)}
     print(f"top grasps against each view's labels; with its object's whole candidate pool; and with every "
           f"look-alike grasp too ({name}: seed {seed}, generator version {version}, {len(views)} images):")
+    totals, fixed_totals = collections.Counter(), collections.Counter()
+    all_slides: list[tuple[float, float, float]] = []  # of the failures with a grasp near a label's angle
+    images = all_failures = 0  # failures with a grasp
     for path in csv_paths:
         with path.open(newline="") as handle:
             reader = csv.DictReader(handle)
@@ -317,46 +330,44 @@ def print_pool_scores(csv_paths: list[Path], data_dir: str = "", draw: Path | No
             if missing:
                 raise SystemExit(f"{path}: not a per-image CSV of mtf-grasp evaluate (no {', '.join(sorted(missing))})")
             rows = list(reader)
-        labelled = pooled = look_alike = no_grasp = slid_here = 0
-        fixed = collections.Counter()
+        hits, fixed = collections.Counter(), collections.Counter()
+        slides: list[tuple[float, float, float]] = []
+        no_grasp = failures = 0
         for line, row in enumerate(rows, start=2):
             if row["sample_id"] not in views:
                 raise SystemExit(f"{path}:{line}: {row['sample_id']!r} is not a view of {name} (seed {seed})")
             view = views[row["sample_id"]]
             grasp = predicted_grasp(row)
-            right = grasp is not None and is_grasp_success(grasp, view.positives)
-            if right != (row["success"] == "1"):
+            row_hits = labelling_hits(grasp, view)
+            if row_hits["labels"] != (row["success"] == "1"):
                 raise SystemExit(f"{path}:{line}: the row's verdict ({row['success']}) does not come out again "
                                  f"against {row['sample_id']}'s labels: not a CSV of {name}?")
-            with_pool = np.concatenate([view.positives, _corners(view.pool)])
-            in_pool = grasp is not None and is_grasp_success(grasp, with_pool)
-            with_look_alikes = np.concatenate([with_pool, _corners(view.look_alikes)])
-            like = grasp is not None and is_grasp_success(grasp, with_look_alikes)
-            labelled += right
-            pooled += in_pool
-            look_alike += like
-            if draw is not None and like and not in_pool and len(tiles) < draw_count:
+            hits += row_hits
+            fixed += labelling_hits(fixed_grasp(view), view)
+            if grasp is None:
+                no_grasp += 1
+                continue
+            if draw is not None and row_hits["look-alikes"] and not row_hits["pools"] and len(tiles) < draw_count:
                 tiles.append(draw_look_alike_hit(Path(row["file"]), view, grasp))
-            no_grasp += grasp is None
-            fixed += fixed_grasp_scores(view)
-            if grasp is not None and not right:
+            if not row_hits["labels"]:
+                failures += 1
                 slide = slide_from_label(grasp, view.positives)
-                if slide is None:
-                    unmatched += 1
-                else:
+                if slide is not None:
                     slides.append(slide)
-                    slid_here += 1
         count = len(rows)
-        print(f"  {path}: {count} images, right against the labels {labelled} ({labelled / count:.1%}), "
-              f"with the whole pools {pooled} ({pooled / count:.1%}), with every look-alike grasp {look_alike} "
-              f"({look_alike / count:.1%}); no grasp found {no_grasp}")
-        print("    a fixed grasp on the same images (horizontal, at the labels' mean centre, their median opening): "
-              + ", ".join(f"{labelling} {fixed[labelling]} ({fixed[labelling] / count:.1%})"
-                          for labelling in FIXED_SCORES))
-        print_slides(slides[len(slides) - slid_here:], count - labelled - no_grasp)
+        print(f"  {path}: {count} images, right against {_shares(hits, count)}; no grasp found {no_grasp}")
+        print(f"    a fixed grasp on the same images (horizontal, at the labels' mean centre, their median opening): "
+              f"{_shares(fixed, count)}")
+        print_slides(slides, failures)
+        totals += hits
+        fixed_totals += fixed
+        all_slides += slides
+        images += count
+        all_failures += failures
     if len(csv_paths) > 1:
-        print("  all the CSVs together:")
-        print_slides(slides, len(slides) + unmatched)
+        print(f"  all the CSVs together: {images} images, right against {_shares(totals, images)}")
+        print(f"    the fixed grasp: {_shares(fixed_totals, images)}")
+        print_slides(all_slides, all_failures)
     if draw is not None:
         write_montage(tiles, draw)
 

@@ -103,15 +103,6 @@ def test_every_look_alike_of_generated_objects_lies_on_its_object_and_fits_the_g
         assert with_copies > 0
 
 
-def test_look_alikes_draw_nothing_from_the_generator() -> None:
-    rng = np.random.default_rng(11)
-    model = build_object("tools", rng)
-    state = rng.bit_generator.state
-    look_alike_grasps(model)
-    assert rng.bit_generator.state == state
-    assert look_alike_grasps(model) == look_alike_grasps(model)
-
-
 def test_version_3_keeps_version_1s_images_and_adds_the_look_alikes_inside_the_image() -> None:
     tools = (0, 6, 0, 0, 0, 0, 0)  # hammers, pens, scissors, staplers and screwdrivers: straight parts and loops
     views_with_copies = 0

@@ -465,14 +465,14 @@ def _opening_per_chord(part: Part, grasp: Grasp) -> float:
     return grasp.length / (extent[1] - extent[0])
 
 
-def _across_grasp(part: Part, point: tuple[float, float], like: Grasp, margin: float) -> Grasp | None:
-    """A grasp like ``like`` through ``point``, centred on the part's chord there (None off the part)."""
-    extent = chord(part, point, like.angle)
+def _across_grasp(part: Part, point: tuple[float, float], angle: float, jaw: float, margin: float) -> Grasp | None:
+    """A grasp closing at ``angle`` through ``point``, centred on the part's chord there (None off the part)."""
+    extent = chord(part, point, angle)
     if extent is None:
         return None
     mid = 0.5 * (extent[0] + extent[1])
-    return Grasp(point[0] + mid * math.cos(like.angle), point[1] - mid * math.sin(like.angle), like.angle,
-                 (extent[1] - extent[0]) * margin, like.width)
+    return Grasp(point[0] + mid * math.cos(angle), point[1] - mid * math.sin(angle), angle,
+                 (extent[1] - extent[0]) * margin, jaw)
 
 
 def _along_copies(part: Part, across: list[Grasp]) -> list[Grasp]:
@@ -480,13 +480,15 @@ def _along_copies(part: Part, across: list[Grasp]) -> list[Grasp]:
     axis = np.array([math.cos(part.angle), -math.sin(part.angle)])  # the part's axis on screen
     centre = np.array(part.centre)
     positions = np.array([float(np.dot((g.x, g.y) - centre, axis)) for g in across])
+    margins = [_opening_per_chord(part, g) for g in across]
     step = 0.5 * min(g.width for g in across)
     count = math.ceil((positions.max() - positions.min()) / step) + 1
     copies = []
     for t in np.linspace(positions.min(), positions.max(), count):
-        nearest = across[int(np.argmin(np.abs(positions - t)))]
+        nearest = int(np.argmin(np.abs(positions - t)))
         point = centre + t * axis
-        copy = _across_grasp(part, (float(point[0]), float(point[1])), nearest, _opening_per_chord(part, nearest))
+        copy = _across_grasp(part, (float(point[0]), float(point[1])), across[nearest].angle, across[nearest].width,
+                             margins[nearest])
         if copy is not None:
             copies.append(copy)
     return copies
@@ -512,8 +514,7 @@ def _loop_copies(part: Part, grasps: list[Grasp]) -> list[Grasp]:
     for psi in np.linspace(start, start + span, count):
         rx, ry = fraction * part.half[0] * math.cos(psi), -fraction * part.half[1] * math.sin(psi)
         point = (part.centre[0] + rx * c + ry * s, part.centre[1] - rx * s + ry * c)
-        like = Grasp(first.x, first.y, float(psi) + part.angle, first.length, first.width)
-        copy = _across_grasp(part, point, like, margin)
+        copy = _across_grasp(part, point, float(psi) + part.angle, first.width, margin)
         if copy is not None:
             copies.append(copy)
     return copies
