@@ -417,6 +417,7 @@ def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int, i
     for name, network in run["networks"].items():
         save_model(folder / name / "model.pt", settings.model, network.state_dict(), settings.image_size,
                    run["crop_size"], standardise_input=settings.standardise_input, dataset=settings.dataset,
+                   synthetic_version=settings.data.builtin_version,
                    epochs=epochs, test_accuracy=run["history"][-1][name], split=settings.data.split,
                    test_fraction=settings.data.test_fraction, seed=settings.seed,
                    init_seed=settings.seed if init_seed is None else init_seed, warmup_epochs=warmup_epochs,

@@ -39,6 +39,9 @@ Usage::
     python benchmarks/bench_oracle.py --sizes --candidates     # only the image-only ceiling
     python benchmarks/bench_oracle.py --sizes --pool-score EV/per-image.csv   # a model against pools, look-alikes
     python benchmarks/bench_oracle.py --sizes --data-dir /tmp/synth-val-s11 --pool-score EV-new/per-image.csv
+
+``--synthetic-version V`` picks the built-in set's labels (default: the run config's default, 3); the figures
+of docs/pipeline.md before session 22 are version 1's (``--synthetic-version 1``).
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ from mtf_grasp_app.data.categories import PAPER_CLASS_COUNTS  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.data.splits import image_wise_split  # noqa: E402
-from mtf_grasp_app.data.synthetic.scene import DEFAULT_GENERATOR_VERSION  # noqa: E402
+from mtf_grasp_app.data.synthetic.scene import DEFAULT_GENERATOR_VERSION, GENERATOR_VERSIONS  # noqa: E402
 from mtf_grasp_app.data.synthetic.writer import read_synthetic_metadata  # noqa: E402
 from mtf_grasp_app.grasp.decode import JAW_FRACTION, decode_grasps  # noqa: E402
 from mtf_grasp_app.grasp.geometry import Grasp  # noqa: E402
@@ -76,6 +79,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", default="synthetic", help="synthetic (default), cornell or jacquard")
     parser.add_argument("--data-dir", default="", help="dataset folder (default: the built-in synthetic set)")
+    parser.add_argument("--synthetic-version", type=int, choices=GENERATOR_VERSIONS, default=DEFAULT_GENERATOR_VERSION,
+                        help=f"labels of the built-in set (default {DEFAULT_GENERATOR_VERSION})")
     parser.add_argument("--sizes", type=int, nargs="*", default=[32, 96], help="model input sizes")
     parser.add_argument("--candidates", action="store_true",
                         help="also the image-only ceiling of the built-in synthetic set (regenerates it in memory)")
@@ -182,9 +187,9 @@ def candidate_ceiling(pool: list[Grasp], labelled: np.ndarray, rng: np.random.Ge
     return float(chance[best] / draws), is_grasp_success(as_prediction(pool[best]), labelled)
 
 
-def print_candidate_ceiling() -> None:
+def print_candidate_ceiling(version: int = DEFAULT_GENERATOR_VERSION) -> None:
     base = RunSettings().data
-    views = candidate_pools(seed=0)
+    views = candidate_pools(seed=0, version=version)
     rng = np.random.default_rng(0)
     results = [candidate_ceiling(view.pool, view.positives, rng) for view in views]
     chance = np.array([r[0] for r in results])
@@ -302,15 +307,15 @@ def print_slides(slides: list[tuple[float, float, float]], failures_with_grasp: 
 
 
 def print_pool_scores(csv_paths: list[Path], data_dir: str = "", draw: Path | None = None,
-                      draw_count: int = 8) -> None:
+                      draw_count: int = 8, builtin_version: int = DEFAULT_GENERATOR_VERSION) -> None:
     """Each CSV's top grasps scored against the labels, the labels and whole pools, and every look-alike too.
 
-    The CSVs are of the built-in set, or of the synthetic set in ``data_dir`` (regenerated from its
-    ``synthetic.json``). With ``draw``, a picture of the first ``draw_count`` top grasps that match a
-    look-alike grasp but neither a label nor a candidate.
+    The CSVs are of the built-in set (of generator version ``builtin_version``), or of the synthetic set
+    in ``data_dir`` (regenerated from its ``synthetic.json``). With ``draw``, a picture of the first
+    ``draw_count`` top grasps that match a look-alike grasp but neither a label nor a candidate.
     """
     tiles: list[np.ndarray] = []
-    seed, class_counts, version = 0, PAPER_CLASS_COUNTS, DEFAULT_GENERATOR_VERSION
+    seed, class_counts, version = 0, PAPER_CLASS_COUNTS, builtin_version
     try:
         if data_dir:
             seed, class_counts, version = read_synthetic_metadata(Path(data_dir))
@@ -374,7 +379,7 @@ def print_pool_scores(csv_paths: list[Path], data_dir: str = "", draw: Path | No
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    base = RunSettings().data
+    base = dataclasses.replace(RunSettings().data, synthetic_version=args.synthetic_version)
     splits = ("test", "train") if args.split == "all" else (args.split,)
     print(f"label ceiling of {args.dataset} {args.data_dir or '(built-in set)'}, crop {base.crop_size}, "
           f"{base.split} split, test fraction {base.test_fraction}")
@@ -391,9 +396,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{size:>4}  {name:>5}  {len(prepared):>6}  {accuracy:>7.1%}  {dict(kinds) or '-'}"
                   f"  (images with an opening > {width_scale(size):.0f} px, clipped: {clipped:.1%})")
     if args.candidates:
-        print_candidate_ceiling()
+        print_candidate_ceiling(args.synthetic_version)
     if args.pool_score:
-        print_pool_scores(args.pool_score, args.data_dir, args.draw)
+        print_pool_scores(args.pool_score, args.data_dir, args.draw, builtin_version=args.synthetic_version)
     return 0
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from mtf_grasp_app.data.loading import DATASETS, DataSpec
 from mtf_grasp_app.data.partitioning import PARTITIONINGS, PartitionSpec
 from mtf_grasp_app.data.splits import SPLITS
-from mtf_grasp_app.data.synthetic import DEFAULT_IMAGES, MAX_IMAGES
+from mtf_grasp_app.data.synthetic import DEFAULT_GENERATOR_VERSION, DEFAULT_IMAGES, GENERATOR_VERSIONS, MAX_IMAGES
 from mtf_grasp_app.grasp.devices import check_device_name
 from mtf_grasp_app.grasp.models import MODEL_NAMES
 from mtf_grasp_app.grasp.optim import OPTIMIZERS
@@ -77,6 +77,7 @@ class RunSettings:
     data_dir: str = ""
     categories: str = ""
     synthetic_images: int = DEFAULT_IMAGES
+    synthetic_version: int = DEFAULT_GENERATOR_VERSION
     split: str = "image-wise"
     test_fraction: float = 0.1
     partitioning: str = "quantity"
@@ -133,7 +134,7 @@ class RunSettings:
     def data(self) -> DataSpec:
         """The dataset, its preprocessing and its held-out split (what ``load_data`` takes)."""
         return DataSpec(self.dataset, self.data_dir, self.categories, self.image_size, self.crop_size, self.split,
-                        self.test_fraction, self.seed, self.synthetic_images)
+                        self.test_fraction, self.seed, self.synthetic_images, self.synthetic_version)
 
     @property
     def partition(self) -> PartitionSpec:
@@ -257,6 +258,9 @@ def _check(s: RunSettings) -> None:
     if not 7 <= s.synthetic_images <= MAX_IMAGES:
         raise ConfigError("synthetic-images", f"must be in [7, {MAX_IMAGES}] (one image per class at least; "
                                               f"Cornell's ids are four digits), got {s.synthetic_images}")
+    if s.synthetic_version not in GENERATOR_VERSIONS:
+        raise ConfigError("synthetic-version", f"must be one of {', '.join(map(str, GENERATOR_VERSIONS))} (the "
+                                               f"generator's label versions), got {s.synthetic_version}")
     if not 0.0 < s.test_fraction < 1.0:
         raise ConfigError("test-fraction", f"must be in (0, 1), got {s.test_fraction}")
     for key in ("lambda_dds", "lambda_dqs"):

@@ -15,7 +15,9 @@ Which images (``--split``):
   default);
 * ``all``: every image, for data the model never saw (e.g. real images for a synthetic-trained model).
 
-``--max-images`` keeps the first N of them, in the dataset's order.
+``--max-images`` keeps the first N of them, in the dataset's order. The built-in synthetic set's labels are
+those of generator version ``synthetic-version``: the flag's, else the one the model was trained on (a model
+file from before session 22 records none: version 1), else the settings' default.
 
 Outputs in ``--out``:
 
@@ -55,6 +57,7 @@ from mtf_grasp_app.data.images import read_rgb
 from mtf_grasp_app.data.loading import DataSpec, dataset_records, load_data
 from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.data.samples import SampleFiles
+from mtf_grasp_app.data.synthetic import UNRECORDED_GENERATOR_VERSION
 from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model
 from mtf_grasp_app.grasp.metric import match_grasp
@@ -75,20 +78,26 @@ _OVERLAY_GLOB = "worst-*.png"
 #: At most this many categories are printed (the paper's 7 classes are); summary.json has them all.
 _PRINTED_CATEGORIES = 10
 #: Run-config keys the command offers as flags (the held-out protocol and the rest via --run-config).
-_SETTING_FLAGS = ("dataset", "data-dir", "categories", "test-fraction", "seed")
+_SETTING_FLAGS = ("dataset", "data-dir", "categories", "synthetic-version", "test-fraction", "seed")
 
-#: The run-config keys that fix the held-out split, the model file's field for each and its type.
-_HELD_OUT_FIELDS = (("split", "split", str), ("test-fraction", "test_fraction", float), ("seed", "seed", int))
+#: The run-config keys that fix the held-out images and their labels, the model file's field for each and its type.
+_HELD_OUT_FIELDS = (("split", "split", str), ("test-fraction", "test_fraction", float), ("seed", "seed", int),
+                    ("synthetic-version", "synthetic_version", int))
 
 
 def recorded_held_out(meta: dict[str, Any]) -> dict[str, object]:
-    """The held-out split's run-config values that a model file records.
+    """The run-config values of the held-out images and their labels that a model file records.
 
-    train-central's and a federated run's ``model.pt`` record ``split``, ``test-fraction`` and ``seed``;
-    a field the file lacks, or holds with another type, is left out.
+    train-central's and a federated run's ``model.pt`` record ``split``, ``test-fraction``, ``seed`` and
+    the built-in set's ``synthetic_version`` (None when trained on a ``data-dir``); a field held with
+    another type is left out, and a file without ``synthetic_version`` gets
+    :data:`~mtf_grasp_app.data.synthetic.UNRECORDED_GENERATOR_VERSION`, the built-in set of its time.
     """
-    return {key: meta[field] for key, field, kind in _HELD_OUT_FIELDS
-            if isinstance(meta.get(field), kind) and not isinstance(meta.get(field), bool)}
+    recorded = {key: meta[field] for key, field, kind in _HELD_OUT_FIELDS
+                if isinstance(meta.get(field), kind) and not isinstance(meta.get(field), bool)}
+    if "synthetic_version" not in meta:
+        recorded["synthetic-version"] = UNRECORDED_GENERATOR_VERSION
+    return recorded
 
 
 @dataclass
@@ -221,6 +230,8 @@ def _data_spec(args: argparse.Namespace, meta: dict[str, Any], checkpoint: Path)
             sources[key] = f"--{key} / --run-config" if key in _SETTING_FLAGS else "--run-config"
         elif key in recorded:
             values[key], sources[key] = recorded[key], "the model file"
+            if key == "synthetic-version" and "synthetic_version" not in meta:
+                sources[key] = f"the model file's time (it records none: version {UNRECORDED_GENERATOR_VERSION})"
         else:
             sources[key] = "the settings' default"
     if args.crop_size is not None:
@@ -318,7 +329,8 @@ def _summary(results: list[ImageResult], args: argparse.Namespace, checkpoint: P
         "median-angle-error-deg": float(np.median([r.angle_error_deg for r in found])) if found else None,
         "per-category": categories,
         "checkpoint": {"path": str(checkpoint), **meta},
-        "data": {"dataset": spec.dataset, "source": str(source), "categories": spec.categories or None,
+        "data": {"dataset": spec.dataset, "source": str(source), "synthetic-version": spec.builtin_version,
+                 "categories": spec.categories or None,
                  "split": args.split, "held-out": held_out if args.split == "held-out" else None,
                  "max-images": args.max_images, "image-size": spec.image_size, "crop-size": spec.input_crop_size},
         "args": {key: str(value) if isinstance(value, Path) else value for key, value in vars(args).items()},

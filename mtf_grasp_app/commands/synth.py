@@ -39,8 +39,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         default=DEFAULT_GENERATOR_VERSION,
                         help=f"label version (default {DEFAULT_GENERATOR_VERSION}); 2: the same images with "
                              "every round rim labelled all around; 3: with every look-alike grasp labelled "
-                             "(docs/pipeline.md); runs read such a set through run config 'data-dir', the "
-                             "built-in set is version 1")
+                             "(docs/pipeline.md); with seed 0 it is the built-in set of run config "
+                             "'synthetic-version'")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

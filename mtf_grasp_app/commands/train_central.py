@@ -16,8 +16,8 @@ The data, model, batch size, learning rate, optimiser (and SGD's momentum), seed
 pyproject); only the centralised schedule (:class:`CentralSchedule`: epochs, per-epoch learning-rate
 schedule, zoom) is its own.
 
-Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size, dataset, the held-out
-split's split, test fraction and seed;
+Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size, dataset, the built-in
+set's generator version, the held-out split's split, test fraction and seed;
 :func:`mtf_grasp_app.grasp.checkpoint.save_model`) and ``history.json`` (per-epoch figures and the baselines).
 """
 
@@ -223,8 +223,9 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
         folder / MODEL_FILE, settings.model, net.state_dict(), settings.image_size,
         data.train.crop_size,  # None: whole images (Jacquard)
         standardise_input=settings.standardise_input,
-        dataset=settings.dataset, epochs=schedule.epochs, test_accuracy=float(result.final_accuracy),
-        split=settings.data.split, test_fraction=settings.data.test_fraction, seed=settings.seed,
+        dataset=settings.dataset, synthetic_version=settings.data.builtin_version, epochs=schedule.epochs,
+        test_accuracy=float(result.final_accuracy), split=settings.data.split,
+        test_fraction=settings.data.test_fraction, seed=settings.seed,
     )
     history_path = folder / "history.json"
     result.checkpoint, result.history = str(checkpoint), str(history_path)
@@ -233,9 +234,9 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
 
 
 #: Run-config keys the command offers as flags (the rest via --run-config).
-SETTING_FLAGS = ("dataset", "data-dir", "categories", "model", "image-size", "crop-size", "batch-size", "lr",
-                 "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction", "augment",
-                 "augment-mirror")
+SETTING_FLAGS = ("dataset", "data-dir", "categories", "synthetic-version", "model", "image-size", "crop-size",
+                 "batch-size", "lr", "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction",
+                 "augment", "augment-mirror")
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

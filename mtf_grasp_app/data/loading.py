@@ -5,9 +5,9 @@ Every command and the Flower app call :func:`load_data` with a :class:`DataSpec`
 
 Datasets and where their categories come from:
 
-* ``"synthetic"`` — the built-in synthetic set of ``synthetic_images`` images
-  (:func:`~mtf_grasp_app.data.synthetic.ensure_synthetic`, generated into the cache the first
-  time, one folder per size), or a synthetic folder given as ``data_dir``.
+* ``"synthetic"`` — the built-in synthetic set of ``synthetic_images`` images labelled by generator
+  version ``synthetic_version`` (:func:`~mtf_grasp_app.data.synthetic.ensure_synthetic`, generated into
+  the cache the first time, one folder per size and version), or a synthetic folder given as ``data_dir``.
   Categories: its ``categories.csv`` (or the ``categories`` file, when given).
 * ``"cornell"`` — :func:`~mtf_grasp_app.data.cornell.read_cornell` on ``data_dir``. Categories: the
   ``categories`` file, picked by its name — ``*.csv`` is a categories CSV, ``z.txt`` (any
@@ -37,7 +37,7 @@ from mtf_grasp_app.data.jacquard import read_jacquard
 from mtf_grasp_app.data.preprocess import PreparedArrays, prepare
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.splits import SPLITS, split_indices
-from mtf_grasp_app.data.synthetic import DEFAULT_IMAGES, ensure_synthetic
+from mtf_grasp_app.data.synthetic import DEFAULT_GENERATOR_VERSION, DEFAULT_IMAGES, ensure_synthetic
 
 __all__ = ["DATASETS", "DataSpec", "DataSplits", "clear_loaded", "dataset_records", "load_data"]
 
@@ -73,6 +73,9 @@ class DataSpec:
     synthetic_images : int
         Size of the built-in synthetic set (``dataset="synthetic"`` without ``data_dir``), split
         over the classes in the paper's proportions; the default 885 is the paper's own counts.
+    synthetic_version : int
+        Generator version of the built-in set's labels
+        (:data:`~mtf_grasp_app.data.synthetic.GENERATOR_VERSIONS`); a ``data_dir`` set has its own.
     """
 
     dataset: str
@@ -84,6 +87,7 @@ class DataSpec:
     test_fraction: float
     seed: int
     synthetic_images: int = DEFAULT_IMAGES
+    synthetic_version: int = DEFAULT_GENERATOR_VERSION
 
     @property
     def input_crop_size(self) -> int | None:
@@ -92,21 +96,27 @@ class DataSpec:
 
     @property
     def builtin_synthetic(self) -> bool:
-        """Whether the samples are the built-in synthetic set of ``synthetic_images`` images."""
+        """Whether the samples are the built-in synthetic set (``synthetic_images``, ``synthetic_version``)."""
         return self.dataset == "synthetic" and not self.data_dir
+
+    @property
+    def builtin_version(self) -> int | None:
+        """The built-in set's generator version, or None where the samples come from ``data_dir``."""
+        return self.synthetic_version if self.builtin_synthetic else None
 
     def resolved(self) -> DataSpec:
         """The same spec with absolute paths, so one folder named two ways is loaded once.
 
-        ``synthetic_images`` only matters for the built-in set; elsewhere it takes its default, so
-        it does not split the in-process memo.
+        ``synthetic_images`` and ``synthetic_version`` only matter for the built-in set; elsewhere they
+        take their defaults, so they do not split the in-process memo.
         """
         def resolve(path: str) -> str:
             return str(Path(path).expanduser().resolve()) if path else ""
 
-        images = self.synthetic_images if self.builtin_synthetic else DEFAULT_IMAGES
+        builtin = self.builtin_synthetic
         return dataclasses.replace(self, data_dir=resolve(self.data_dir), categories=resolve(self.categories),
-                                   synthetic_images=images)
+                                   synthetic_images=self.synthetic_images if builtin else DEFAULT_IMAGES,
+                                   synthetic_version=self.synthetic_version if builtin else DEFAULT_GENERATOR_VERSION)
 
 
 @dataclass(frozen=True)
@@ -191,12 +201,13 @@ def _class_order(categories: list[str]) -> tuple[str, ...]:
     return tuple(sorted(present))
 
 
-def _read_records(dataset: str, data_dir: str, synthetic_images: int) -> tuple[list[SampleFiles], Path]:
+def _read_records(spec: DataSpec) -> tuple[list[SampleFiles], Path]:
+    dataset, data_dir = spec.dataset, spec.data_dir
     if dataset == "synthetic":
         if not data_dir:
-            # Generated into the cache the first time, one folder per size (robots sharing a
-            # machine find the folder the server or the first robot wrote).
-            root = Path(ensure_synthetic(seed=0, num_images=synthetic_images))
+            # Generated into the cache the first time, one folder per size and version (robots
+            # sharing a machine find the folder the server or the first robot wrote).
+            root = Path(ensure_synthetic(seed=0, num_images=spec.synthetic_images, version=spec.synthetic_version))
         else:
             root = _existing_dir(data_dir, dataset)
         return read_cornell(root), root
@@ -223,7 +234,7 @@ def dataset_records(spec: DataSpec) -> tuple[list[SampleFiles], Path]:
     if spec.dataset not in DATASETS:
         raise ValueError(f"unknown dataset {spec.dataset!r}; expected one of {', '.join(DATASETS)}")
     resolved = spec.resolved()
-    return _read_records(resolved.dataset, resolved.data_dir, resolved.synthetic_images)
+    return _read_records(resolved)
 
 
 def load_data(spec: DataSpec) -> DataSplits:
@@ -255,7 +266,7 @@ def load_data(spec: DataSpec) -> DataSplits:
 
 @functools.cache
 def _load_resolved(spec: DataSpec) -> DataSplits:
-    records, root = _read_records(spec.dataset, spec.data_dir, spec.synthetic_images)
+    records, root = _read_records(spec)
     if not records:
         raise ValueError(f"dataset {spec.dataset!r} at {root} has no usable sample")
     labels, label_source = _categories(records, spec.dataset, root, spec.categories)

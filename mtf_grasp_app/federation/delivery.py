@@ -163,6 +163,11 @@ def _input_crop_size(settings: RunSettings, node_config: Mapping[str, object]) -
     return None if dataset == "jacquard" else settings.crop_size
 
 
+def _builtin_version(settings: RunSettings, node_config: Mapping[str, object]) -> int | None:
+    """The built-in set's generator version where this robot reads it; None for its own ``data-dir``."""
+    return None if "data-dir" in node_config else settings.data.builtin_version
+
+
 def receive_final_model(message: Message, settings: RunSettings, node_config: Mapping[str, object],
                         node_id: int) -> RecordDict:
     """Save the delivered model on this robot, read it back, and return the receipt to reply with.
@@ -182,7 +187,8 @@ def receive_final_model(message: Message, settings: RunSettings, node_config: Ma
     state_dict = message.content[ARRAYS_KEY].to_torch_state_dict()
     save_model(path, settings.model, state_dict, settings.image_size, _input_crop_size(settings, node_config),
                standardise_input=settings.standardise_input,
-               dataset=settings.dataset, strategy=settings.strategy, rounds=settings.num_server_rounds,
+               dataset=settings.dataset, synthetic_version=_builtin_version(settings, node_config),
+               strategy=settings.strategy, rounds=settings.num_server_rounds,
                seed=settings.seed, run=run_name, robot=_robot_key(node_config, node_id))
     load_model(path)  # what `mtf-grasp predict --checkpoint` does first: it must rebuild the network
     saved = state_dict_digest(load_torch_file(path, "model file")["state_dict"])

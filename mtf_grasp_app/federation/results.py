@@ -162,7 +162,7 @@ class RunRecorder:
         return save_model(
             self.run_dir / MODEL_FILE, settings.model, arrays.to_torch_state_dict(), settings.image_size,
             settings.data.input_crop_size, standardise_input=settings.standardise_input,
-            dataset=settings.dataset, strategy=settings.strategy,
+            dataset=settings.dataset, synthetic_version=settings.data.builtin_version, strategy=settings.strategy,
             rounds=settings.num_server_rounds, split=settings.data.split,
             test_fraction=settings.data.test_fraction, seed=settings.seed,
         )

@@ -110,6 +110,8 @@ def test_the_held_out_accuracy_is_what_train_central_measured(central_run: Path,
     assert summary["accuracy"] == history["final_accuracy"]
     assert summary["checkpoint"]["path"] == str(central_run / MODEL_FILE)
     assert (summary["checkpoint"]["model"], summary["checkpoint"]["image_size"]) == ("grconvnet-lite", 32)
+    assert summary["checkpoint"]["synthetic_version"] is None  # a data-dir set, not the built-in one
+    assert summary["data"]["synthetic-version"] is None
     held_out = summary["data"]["held-out"]
     assert summary["data"]["split"] == "held-out"
     assert (held_out["split"], held_out["test-fraction"], held_out["seed"]) == ("image-wise", 0.2, 5)
@@ -214,6 +216,35 @@ def untrained(tmp_path: Path):
         return save_model(tmp_path / f"untrained-{crop_size}.pt", "ggcnn-lite", build_model("ggcnn-lite").state_dict(),
                           96, crop_size, dataset="synthetic")
     return write
+
+
+@pytest.mark.parametrize(("recorded", "flag", "scored"), [
+    ({}, [], 1),                                  # a model file from before the field: the built-in set of its time
+    ({"synthetic_version": 2}, [], 2),            # what the model was trained on
+    ({"synthetic_version": None}, [], 3),         # trained on a data-dir set: the settings' default
+    ({"synthetic_version": 1}, ["--synthetic-version", "3"], 3),  # the flag wins
+])
+def test_the_built_in_set_is_scored_with_the_labels_the_model_was_trained_on(
+        recorded: dict[str, Any], flag: list[str], scored: int, tiny_synthetic: Path, tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    asked: list[int] = []
+
+    def fake_ensure(seed: int = 0, root: Path | None = None, num_images: int = 885, version: int = 0,
+                    **_: object) -> Path:
+        asked.append(version)
+        return tiny_synthetic
+
+    monkeypatch.setattr(loading, "ensure_synthetic", fake_ensure)
+    loading.clear_loaded()
+    torch.manual_seed(0)
+    checkpoint = save_model(tmp_path / "model.pt", "ggcnn-lite", build_model("ggcnn-lite").state_dict(), 32, 224,
+                            dataset="synthetic", seed=0, **recorded)
+    out = tmp_path / "eval"
+    assert _evaluate("--checkpoint", str(checkpoint), "--run-config", "synthetic-images=28", "--max-images", "2",
+                     "--worst", "0", "--out", str(out), *flag) == 0
+    loading.clear_loaded()
+    assert set(asked) == {scored}
+    assert _summary(out)["data"]["synthetic-version"] == scored
 
 
 def test_on_every_real_cornell_sample(cornell_dir: Path, untrained, tmp_path: Path, monkeypatch):

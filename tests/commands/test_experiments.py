@@ -98,6 +98,8 @@ def test_laptop_profile_keeps_the_paper_structure():
     assert profile["local-epochs"] == profile["low-epochs"]
     # one optimiser for every algorithm, one that FedNova's normaliser is exact for
     assert profile["optimizer"] == "sgd" and load_settings({**profile, "strategy": "fednova"}).momentum == 0.9
+    # the labels every grid of docs/experiments.md was measured on, not the built-in set's default
+    assert profile["synthetic-version"] == 1 and load_settings(profile).data.builtin_version == 1
     assert load_profile("none") == {}
     with pytest.raises(FileNotFoundError, match="no file"):
         load_profile("/nonexistent/profile.toml")

@@ -43,3 +43,41 @@ def test_each_size_is_its_own_dataset_and_matters_only_for_the_built_in_set(
     assert loading.load_data(own.replace(synthetic_images=50).data) is loading.load_data(own.data)
     assert asked == [28, 29]
     loading.clear_loaded()
+
+
+def test_synthetic_version_reaches_the_data_spec_and_defaults_to_every_look_alike() -> None:
+    assert RunSettings().synthetic_version == 3
+    assert RunSettings().data.builtin_version == 3
+    assert load_settings({"synthetic-version": 1}, check_paths=False).data.synthetic_version == 1
+    # a folder of one's own has its own labels: no built-in version is recorded for it
+    assert RunSettings(data_dir="/somewhere").data.builtin_version is None
+
+
+@pytest.mark.parametrize("bad", [0, 4])
+def test_synthetic_version_out_of_range_names_the_key(bad: int) -> None:
+    with pytest.raises(ConfigError, match=r"run config 'synthetic-version': must be one of 1, 2, 3"):
+        load_settings({"synthetic-version": bad}, check_paths=False)
+
+
+def test_each_version_is_its_own_dataset_and_matters_only_for_the_built_in_set(
+    tiny_synthetic: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    asked: list[int] = []
+
+    def fake_ensure(seed: int = 0, root: Path | None = None, num_images: int = 885, version: int = 0,
+                    **_: object) -> Path:
+        asked.append(version)
+        return tiny_synthetic
+
+    monkeypatch.setattr(loading, "ensure_synthetic", fake_ensure)
+    loading.clear_loaded()
+    base = load_settings({"image-size": 32, "synthetic-images": 28}, check_paths=False)
+    first = loading.load_data(base.data)
+    assert loading.load_data(base.replace(synthetic_version=1).data) is not first
+    assert loading.load_data(base.replace(synthetic_version=1).data) is loading.load_data(base.replace(
+        synthetic_version=1).data)
+    assert asked == [3, 1]
+    own = base.replace(data_dir=str(tiny_synthetic))
+    assert loading.load_data(own.replace(synthetic_version=1).data) is loading.load_data(own.data)
+    assert asked == [3, 1]
+    loading.clear_loaded()

@@ -43,11 +43,15 @@ from mtf_grasp_app.data.synthetic.writer import read_synthetic_metadata
 from mtf_grasp_app.grasp.geometry import Grasp
 
 SMALL = (2, 3, 2, 2, 2, 2, 3)  # 16 images, every class present
+#: This file pins generator version 1, the built-in set of sessions 1-21 that every grid of docs/experiments.md
+#: was measured on; later versions add labels only (tests/data/test_synthetic_v2.py, test_look_alikes.py).
+V1 = 1
 
 
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return generate_synthetic(tmp_path_factory.mktemp("synth") / "data", seed=5, class_counts=SMALL, progress=False)
+    return generate_synthetic(tmp_path_factory.mktemp("synth") / "data", seed=5, class_counts=SMALL, progress=False,
+                              version=V1)
 
 
 def _digest(folder: Path) -> dict[str, str]:
@@ -107,7 +111,7 @@ def test_z_txt_objects_are_runs_of_views(small_dataset: Path) -> None:
 
 
 def test_files_hold_the_generated_views(small_dataset: Path) -> None:
-    for view in itertools.islice(iter_synthetic_views(seed=5, class_counts=SMALL), 4):
+    for view in itertools.islice(iter_synthetic_views(seed=5, class_counts=SMALL, version=V1), 4):
         stem = small_dataset / "01" / view.sample_id
         bgr = cv2.imread(f"{stem}r.png", cv2.IMREAD_UNCHANGED)
         np.testing.assert_array_equal(bgr[:, :, ::-1], view.rgb)
@@ -119,16 +123,17 @@ def test_files_hold_the_generated_views(small_dataset: Path) -> None:
 
 
 def test_same_seed_same_bytes(tmp_path: Path, small_dataset: Path) -> None:
-    again = generate_synthetic(tmp_path / "again", seed=5, class_counts=SMALL, progress=False)
+    again = generate_synthetic(tmp_path / "again", seed=5, class_counts=SMALL, progress=False, version=V1)
     assert _digest(again) == _digest(small_dataset)
-    other = generate_synthetic(tmp_path / "other", seed=6, class_counts=(1, 0, 0, 0, 0, 0, 0), progress=False)
+    other = generate_synthetic(tmp_path / "other", seed=6, class_counts=(1, 0, 0, 0, 0, 0, 0), progress=False,
+                               version=V1)
     assert _digest(other)["01/pcd0100r.png"] != _digest(small_dataset)["01/pcd0100r.png"]
 
 
 # Measured with the generator as it was before its split into objects/scene/writer (commit
 # ccc10ec, data/synthetic.py), seed 0, one image per class. A change of either value changes the
-# dataset that every default run trains on: add a generator version (GENERATOR_VERSIONS, the cache folder's name) and
-# measure them again.
+# dataset that every grid of docs/experiments.md was measured on: add a generator version (GENERATOR_VERSIONS, the
+# cache folder's name) and measure them again.
 SEVEN_VIEWS_SHA256 = "125a9be75929165a5c4359f10b25bf4c4e5daba30ad227af4dc73708f245fec0"
 SEVEN_FILES_SHA256 = "33e1e5981e19ad740d8b70b77dea8ea6070402a33d89a93b9c6af43ae4378d22"
 
@@ -136,7 +141,7 @@ SEVEN_FILES_SHA256 = "33e1e5981e19ad740d8b70b77dea8ea6070402a33d89a93b9c6af43ae4
 def test_rendered_views_for_a_fixed_seed_are_pinned() -> None:
     # Pixels, depth, mask and rectangles (rounded as the files write them), before any encoder.
     digest = hashlib.sha256()
-    for view in iter_synthetic_views(seed=0, class_counts=(1,) * 7):
+    for view in iter_synthetic_views(seed=0, class_counts=(1,) * 7, version=V1):
         digest.update(
             f"{view.sample_id} {view.object_id} {view.category} {view.description}"
             f" {view.background_id}\n".encode()
@@ -149,7 +154,7 @@ def test_rendered_views_for_a_fixed_seed_are_pinned() -> None:
 
 def test_written_files_for_a_fixed_seed_are_pinned(tmp_path: Path) -> None:
     # If only this one fails, the PNG/TIFF encoders changed (an OpenCV upgrade), not the rendering.
-    out = generate_synthetic(tmp_path / "seven", seed=0, class_counts=(1,) * 7, progress=False)
+    out = generate_synthetic(tmp_path / "seven", seed=0, class_counts=(1,) * 7, progress=False, version=V1)
     files = _digest(out)
     assert len(files) == 7 * 4 + 3  # four files per image, z.txt, categories.csv, synthetic.json
     listing = "".join(f"{name} {sha}\n" for name, sha in files.items())
@@ -158,7 +163,7 @@ def test_written_files_for_a_fixed_seed_are_pinned(tmp_path: Path) -> None:
 
 def test_rectangles_inside_image_and_across_object() -> None:
     n_views = 0
-    for view in iter_synthetic_views(seed=11, class_counts=(3, 4, 3, 3, 3, 3, 3)):
+    for view in iter_synthetic_views(seed=11, class_counts=(3, 4, 3, 3, 3, 3, 3), version=V1):
         n_views += 1
         rows, cols = view.mask.shape
         for rectangles in (view.positives, view.negatives):
@@ -271,7 +276,7 @@ def test_ensure_synthetic_generates_once(tmp_path: Path, monkeypatch: pytest.Mon
 
     monkeypatch.setattr(writer, "generate_synthetic", small_generate)
     first = ensure_synthetic(seed=2, root=tmp_path)
-    assert first == tmp_path / "synthetic-v1-seed2"
+    assert first == tmp_path / "synthetic-v3-seed2"
     assert ensure_synthetic(seed=2, root=tmp_path) == first
     assert calls == [first]
     assert len(read_cornell(first)) == 7
@@ -280,7 +285,7 @@ def test_ensure_synthetic_generates_once(tmp_path: Path, monkeypatch: pytest.Mon
 def test_ensure_synthetic_uses_cache_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MTF_GRASP_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(writer, "generate_synthetic", lambda out, seed=0, **_: Path(out))
-    assert ensure_synthetic(seed=4) == tmp_path / "cache" / "synthetic-v1-seed4"
+    assert ensure_synthetic(seed=4) == tmp_path / "cache" / "synthetic-v3-seed4"
 
 
 def test_cli_synth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -317,8 +322,8 @@ def test_class_counts_for_images_refuses_impossible_sizes(bad: float) -> None:
 
 def test_cache_folder_is_keyed_by_seed_and_size(tmp_path: Path) -> None:
     # the default size keeps the folder name the cache always had
-    assert synthetic_cache_folder(0, 885, tmp_path) == tmp_path / "synthetic-v1-seed0"
-    assert synthetic_cache_folder(3, 9900, tmp_path) == tmp_path / "synthetic-v1-seed3-n9900"
+    assert synthetic_cache_folder(0, 885, tmp_path) == tmp_path / "synthetic-v3-seed0"
+    assert synthetic_cache_folder(3, 9900, tmp_path) == tmp_path / "synthetic-v3-seed3-n9900"
 
 
 def test_ensure_synthetic_generates_each_size_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -333,7 +338,7 @@ def test_ensure_synthetic_generates_each_size_once(tmp_path: Path, monkeypatch: 
     small = ensure_synthetic(seed=1, root=tmp_path, num_images=7)
     larger = ensure_synthetic(seed=1, root=tmp_path, num_images=9)
     assert ensure_synthetic(seed=1, root=tmp_path, num_images=7) == small
-    assert calls == [("synthetic-v1-seed1-n7", (1,) * 7), ("synthetic-v1-seed1-n9", (1, 2, 1, 1, 1, 1, 2))]
+    assert calls == [("synthetic-v3-seed1-n7", (1,) * 7), ("synthetic-v3-seed1-n9", (1, 2, 1, 1, 1, 1, 2))]
     assert len(read_cornell(small)) == 7 and len(read_cornell(larger)) == 9
     with pytest.raises(ValueError, match="number of images"):
         ensure_synthetic(seed=1, root=tmp_path, num_images=3)
@@ -342,7 +347,7 @@ def test_ensure_synthetic_generates_each_size_once(tmp_path: Path, monkeypatch: 
 def test_cli_synth_num_images_into_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setenv("MTF_GRASP_CACHE", str(tmp_path / "cache"))
-    folder = tmp_path / "cache" / "synthetic-v1-seed2-n8"
+    folder = tmp_path / "cache" / "synthetic-v3-seed2-n8"
     assert main(["synth", "--num-images", "8", "--seed", "2", "--quiet"]) == 0
     assert f"wrote 8 images to {folder}" in capsys.readouterr().out
     assert len(read_cornell(folder)) == 8
