@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,25 @@ def data_spec(dataset: str = "synthetic", data_dir: str | Path | None = None, ca
     """The run's default :class:`DataSpec` with some fields changed (paths may be Paths or None)."""
     return dataclasses.replace(RunSettings().data, dataset=dataset, data_dir=str(data_dir or ""),
                                categories=str(categories or ""), **changes)
+
+
+def serve_builtin_set_from(folder: Path, monkeypatch) -> list[tuple[int, int]]:
+    """Make ``folder`` the built-in set, whatever size and version is asked for; return the (size, version) asked.
+
+    The test gets a fresh in-process data memo (monkeypatch puts the real one back), so no other test sees ``folder``.
+    """
+    import mtf_grasp_app.data.loading as loading
+
+    asked: list[tuple[int, int]] = []
+
+    def fake_ensure(seed: int = 0, root: Path | None = None, num_images: int = 0, version: int = 0,
+                    **_: object) -> Path:
+        asked.append((num_images, version))
+        return folder
+
+    monkeypatch.setattr(loading, "ensure_synthetic", fake_ensure)
+    monkeypatch.setattr(loading, "_load_resolved", functools.cache(loading._load_resolved.__wrapped__))
+    return asked
 
 
 def tiny_run_config(num_robots: int, **changes: object) -> dict[str, object]:

@@ -27,7 +27,7 @@ from mtf_grasp_app.grasp.metric import angle_difference, match_grasp, rectangle_
 from mtf_grasp_app.grasp.models import build_model
 from mtf_grasp_app.grasp.targets import render_targets
 from mtf_grasp_app.grasp.training import evaluate
-from tests.helpers import FixedMaps, data_spec
+from tests.helpers import FixedMaps, data_spec, serve_builtin_set_from
 
 
 @pytest.fixture(autouse=True)
@@ -227,23 +227,14 @@ def untrained(tmp_path: Path):
 def test_the_built_in_set_is_scored_with_the_labels_the_model_was_trained_on(
         recorded: dict[str, Any], flag: list[str], scored: int, tiny_synthetic: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
-    asked: list[int] = []
-
-    def fake_ensure(seed: int = 0, root: Path | None = None, num_images: int = 885, version: int = 0,
-                    **_: object) -> Path:
-        asked.append(version)
-        return tiny_synthetic
-
-    monkeypatch.setattr(loading, "ensure_synthetic", fake_ensure)
-    loading.clear_loaded()
+    asked = serve_builtin_set_from(tiny_synthetic, monkeypatch)
     torch.manual_seed(0)
     checkpoint = save_model(tmp_path / "model.pt", "ggcnn-lite", build_model("ggcnn-lite").state_dict(), 32, 224,
                             dataset="synthetic", seed=0, **recorded)
     out = tmp_path / "eval"
     assert _evaluate("--checkpoint", str(checkpoint), "--run-config", "synthetic-images=28", "--max-images", "2",
                      "--worst", "0", "--out", str(out), *flag) == 0
-    loading.clear_loaded()
-    assert set(asked) == {scored}
+    assert {version for _, version in asked} == {scored}
     assert _summary(out)["data"]["synthetic-version"] == scored
 
 

@@ -135,7 +135,8 @@ def test_predict_loads_the_model_of_train_central(tiny_synthetic: Path, tmp_path
     _predict_on_a_synthetic_view(run / "model.pt", tiny_synthetic, tmp_path / "central.png")
     printed = capsys.readouterr().out
     assert "crop 224x224 px" in printed and "model input 32 px, model grconvnet-lite" in printed
-    assert "against 4 annotated rectangles" in printed
+    annotated = len(read_annotations(tiny_synthetic / "01" / "pcd0100cpos.txt"))
+    assert annotated >= 3 and f"against {annotated} annotated rectangles" in printed
 
 
 def test_predict_loads_the_model_of_a_federated_run(tiny_synthetic: Path, tmp_path: Path, capsys, monkeypatch):

@@ -8,6 +8,7 @@ import pytest
 
 import mtf_grasp_app.data.loading as loading
 from mtf_grasp_app.settings import ConfigError, RunSettings, load_settings
+from tests.helpers import serve_builtin_set_from
 
 
 def test_synthetic_images_reaches_the_data_spec_and_defaults_to_the_paper_set() -> None:
@@ -25,24 +26,16 @@ def test_synthetic_images_out_of_range_names_the_key(bad: int) -> None:
 def test_each_size_is_its_own_dataset_and_matters_only_for_the_built_in_set(
     tiny_synthetic: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    asked: list[int] = []
-
-    def fake_ensure(seed: int = 0, root: Path | None = None, num_images: int = 885, **_: object) -> Path:
-        asked.append(num_images)
-        return tiny_synthetic
-
-    monkeypatch.setattr(loading, "ensure_synthetic", fake_ensure)
-    loading.clear_loaded()
+    asked = serve_builtin_set_from(tiny_synthetic, monkeypatch)
     base = load_settings({"image-size": 32}, check_paths=False)
     first = loading.load_data(base.replace(synthetic_images=28).data)
     assert loading.load_data(base.replace(synthetic_images=28).data) is first  # memoised per size
     loading.load_data(base.replace(synthetic_images=29).data)
-    assert asked == [28, 29]
+    assert [size for size, _ in asked] == [28, 29]
     # a synthetic folder of one's own: the size is not asked for and does not split the memo
     own = base.replace(data_dir=str(tiny_synthetic))
     assert loading.load_data(own.replace(synthetic_images=50).data) is loading.load_data(own.data)
-    assert asked == [28, 29]
-    loading.clear_loaded()
+    assert len(asked) == 2
 
 
 def test_synthetic_version_reaches_the_data_spec_and_defaults_to_every_look_alike() -> None:
@@ -62,22 +55,12 @@ def test_synthetic_version_out_of_range_names_the_key(bad: int) -> None:
 def test_each_version_is_its_own_dataset_and_matters_only_for_the_built_in_set(
     tiny_synthetic: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    asked: list[int] = []
-
-    def fake_ensure(seed: int = 0, root: Path | None = None, num_images: int = 885, version: int = 0,
-                    **_: object) -> Path:
-        asked.append(version)
-        return tiny_synthetic
-
-    monkeypatch.setattr(loading, "ensure_synthetic", fake_ensure)
-    loading.clear_loaded()
+    asked = serve_builtin_set_from(tiny_synthetic, monkeypatch)
     base = load_settings({"image-size": 32, "synthetic-images": 28}, check_paths=False)
     first = loading.load_data(base.data)
-    assert loading.load_data(base.replace(synthetic_version=1).data) is not first
-    assert loading.load_data(base.replace(synthetic_version=1).data) is loading.load_data(base.replace(
-        synthetic_version=1).data)
-    assert asked == [3, 1]
+    version_1 = loading.load_data(base.replace(synthetic_version=1).data)
+    assert version_1 is not first and loading.load_data(base.replace(synthetic_version=1).data) is version_1
+    assert [version for _, version in asked] == [3, 1]
     own = base.replace(data_dir=str(tiny_synthetic))
     assert loading.load_data(own.replace(synthetic_version=1).data) is loading.load_data(own.data)
-    assert asked == [3, 1]
-    loading.clear_loaded()
+    assert len(asked) == 2
