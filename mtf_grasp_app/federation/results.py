@@ -42,6 +42,7 @@ from typing import Any
 from flwr.app import ArrayRecord
 from flwr.common import log
 
+from mtf_grasp_app.data.synthetic import UNRECORDED_GENERATOR_VERSION
 from mtf_grasp_app.federation.processes import pid_alive
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, atomic_write, load_torch_file, save_model, save_torch_file
 from mtf_grasp_app.settings import ConfigError, RunSettings
@@ -223,8 +224,12 @@ def check_resume_config(checkpoint: Mapping[str, Any], settings: RunSettings) ->
         log(logging.WARNING, "resume-from %s: the checkpoint records no run config; it cannot be checked "
             "against this run's", source)
         return
-    defaults = RunSettings().to_run_config()
+    # a key the stored config lacks had its default of then: the settings' now, but for the built-in set's
+    # labels, version 1 before the key existed; they matter only where the run reads the built-in set
+    defaults = {**RunSettings().to_run_config(), "synthetic-version": UNRECORDED_GENERATOR_VERSION}
     current = settings.to_run_config()
+    if settings.data.builtin_version is None:
+        del current["synthetic-version"]
     differing = [
         f"{key} (checkpoint {stored.get(key, defaults[key])!r}, now {value!r})"
         for key, value in current.items()

@@ -25,10 +25,11 @@ from mtf_grasp_app.federation.results import (
     RESUMABLE_KEYS,
     RunFolderBusy,
     RunFolderLock,
+    check_resume_config,
     clear_stale_lock,
     mark_unfinished,
 )
-from mtf_grasp_app.settings import ConfigError, RunSettings
+from mtf_grasp_app.settings import ConfigError, RunSettings, load_settings
 from strategies import LocalGrid
 from tests.federation.test_reliability import node_configs, results, run_config, serve
 
@@ -177,6 +178,20 @@ def test_a_resume_that_changes_training_is_refused_naming_the_keys(one_round_che
         assert text in str(caught.value)
     assert not grid.delivered
     assert results(config)["status"] == "completed"  # the finished run is untouched
+
+
+def test_a_checkpoint_from_before_synthetic_version_resumes_on_version_1_only(tmp_path):
+    # its config has no synthetic-version: the built-in set it trained on was version 1
+    old_config = {k: v for k, v in RunSettings().to_run_config().items() if k != "synthetic-version"}
+    checkpoint = {"results": {"config": old_config}, "round": 1}
+    resume = {"resume-from": str(tmp_path / "checkpoint.pt")}
+    with pytest.raises(ConfigError, match=r"synthetic-version \(checkpoint 1, now 3\)"):
+        check_resume_config(checkpoint, load_settings(resume, check_paths=False))
+    check_resume_config(checkpoint, load_settings({**resume, "synthetic-version": 1}, check_paths=False))
+    # a run on a folder of its own reads no built-in labels: the key does not matter
+    own = {**old_config, "data-dir": str(tmp_path)}
+    check_resume_config({"results": {"config": own}, "round": 1},
+                        load_settings({**resume, "data-dir": str(tmp_path)}, check_paths=False))
 
 
 def test_a_resume_may_change_timeouts_rounds_and_where_results_go(one_round_checkpoint, tmp_path):
