@@ -16,7 +16,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -69,9 +68,9 @@ def main(argv: list[str] | None = None) -> int:
         path = checkpoint / MODEL_FILE if checkpoint.is_dir() else checkpoint
         model, meta = load_model(path)
         values = {**recorded_held_out(meta), "data-dir": args.data_dir, "image-size": int(meta["image_size"])}
-        spec = load_settings(values).data
         if meta["crop_size"] is not None:
-            spec = dataclasses.replace(spec, crop_size=int(meta["crop_size"]))
+            values["crop-size"] = int(meta["crop_size"])
+        spec = load_settings(values).data
         data = load_data(spec)
         train, test = GraspDataset(data.train, augment=False), GraspDataset(data.test, augment=False)
         as_saved, recomputed = recomputed_accuracy(model, train, test, args.batch_size, spec.seed)

@@ -17,7 +17,13 @@ from pathlib import Path
 from mtf_grasp_app.data.loading import DATASETS, DataSpec
 from mtf_grasp_app.data.partitioning import PARTITIONINGS, PartitionSpec
 from mtf_grasp_app.data.splits import SPLITS
-from mtf_grasp_app.data.synthetic import DEFAULT_GENERATOR_VERSION, DEFAULT_IMAGES, GENERATOR_VERSIONS, MAX_IMAGES
+from mtf_grasp_app.data.synthetic import (
+    DEFAULT_GENERATOR_VERSION,
+    DEFAULT_IMAGES,
+    GENERATOR_VERSIONS,
+    MAX_IMAGES,
+    UNRECORDED_GENERATOR_VERSION,
+)
 from mtf_grasp_app.grasp.devices import check_device_name
 from mtf_grasp_app.grasp.models import MODEL_NAMES
 from mtf_grasp_app.grasp.optim import OPTIMIZERS
@@ -26,9 +32,13 @@ from strategies.claims import DEFAULT_MAX_NUM_EXAMPLES
 from strategies.mtf_grasp import RELAYS
 from strategies.ranking import GROUPINGS
 
-__all__ = ["CHOICES", "ConfigError", "EVALUATIONS", "RunSettings", "STRATEGIES", "load_settings"]
+__all__ = ["CHOICES", "ConfigError", "EVALUATIONS", "RunSettings", "STRATEGIES", "UNRECORDED_VALUES", "load_settings"]
 
 STRATEGIES = ("mtf-avg", "mtf-nova", "fedavg", "fednova")
+
+#: What a key meant in a recorded run config (a results.json's, a checkpoint's) written before the key
+#: existed, where that differs from today's default: runs before session 22 read version 1 of the built-in set.
+UNRECORDED_VALUES: dict[str, object] = {"synthetic-version": UNRECORDED_GENERATOR_VERSION}
 EVALUATIONS = ("server", "robots")
 # Each choice list is owned by the module that implements it; only the two above live here.
 CHOICES = {

@@ -42,10 +42,9 @@ from typing import Any
 from flwr.app import ArrayRecord
 from flwr.common import log
 
-from mtf_grasp_app.data.synthetic import UNRECORDED_GENERATOR_VERSION
 from mtf_grasp_app.federation.processes import pid_alive
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, atomic_write, load_torch_file, save_model, save_torch_file
-from mtf_grasp_app.settings import ConfigError, RunSettings
+from mtf_grasp_app.settings import UNRECORDED_VALUES, ConfigError, RunSettings
 
 __all__ = ["LOCK_FILE", "RESUMABLE_KEYS", "RunFolderBusy", "RunFolderLock", "RunRecorder", "check_resume_config",
            "claim_run_folder", "clear_stale_lock", "load_checkpoint", "mark_unfinished", "run_directory"]
@@ -224,9 +223,9 @@ def check_resume_config(checkpoint: Mapping[str, Any], settings: RunSettings) ->
         log(logging.WARNING, "resume-from %s: the checkpoint records no run config; it cannot be checked "
             "against this run's", source)
         return
-    # a key the stored config lacks had its default of then: the settings' now, but for the built-in set's
-    # labels, version 1 before the key existed; they matter only where the run reads the built-in set
-    defaults = {**RunSettings().to_run_config(), "synthetic-version": UNRECORDED_GENERATOR_VERSION}
+    # a key the stored config lacks had its default of then; the built-in set's labels matter only where the
+    # run reads the built-in set
+    defaults = {**RunSettings().to_run_config(), **UNRECORDED_VALUES}
     current = settings.to_run_config()
     if settings.data.builtin_version is None:
         del current["synthetic-version"]
