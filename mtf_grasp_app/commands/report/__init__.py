@@ -6,8 +6,10 @@ per cell; any folder of runs works) and writes into ``--out`` (default ``DIR/rep
 * ``report.md`` — Table II (quantity skew beta x algorithm), Table III (accuracy of the
   low-level robots' own local models at beta = 0.5 / 0.8), Table IV (IID and class non-IID
   alpha), the top-j / lambda sweep; every entry is the final global accuracy (Table III: the
-  robot's last local model) in percent, ``mean ± std`` over seeds (sample standard deviation,
-  ddof = 1; a single seed shows its value and ``n=1``). The paper's figures sit beside them
+  robot's last local model) in percent, ``mean ± 95 % CI`` over seeds (the half-width of Student's t
+  interval of the mean, :func:`~mtf_grasp_app.grasp.stats.mean_interval`; the headers say "±95% CI"),
+  with seeds × test images per run (``2×88``; ``n=2`` where the runs did not record their test images,
+  and for Table III; a single seed has no interval). The paper's figures sit beside them
   where the project has them (:data:`~mtf_grasp_app.commands.report.tables.PAPER_NUMBERS`);
   where not, the table says so;
 * ``cells.csv`` — one row per run;
@@ -16,7 +18,14 @@ per cell; any folder of runs works) and writes into ``--out`` (default ``DIR/rep
   partitioning found, stacked bars), ``bytes.png`` (bytes per round per algorithm);
 * with ``--timeline``: per run that recorded one, ``timeline-<run>.png`` (which robot trained when
   on which worker, from results.json's per-round ``timeline``) and a table of each round's busy and
-  idle worker seconds and its tail. ``DIR`` may be a single run's folder.
+  idle worker seconds and its tail. ``DIR`` may be a single run's folder;
+* with ``--html``: ``report.html``, one self-contained page to look at (figures inline, no other
+  file or URL needed, no script) of a single run's folder or of a grid: a summary line, for a grid
+  the tables above and the per-round figures with a link to each run's section, and per run its
+  ranking and tiers (DDS, DQS, IS, group), accuracy per round, each robot's accuracy, its timeline,
+  bytes per round, its ``--worst`` worst held-out images (``mtf-grasp evaluate`` on the run's
+  ``model.pt`` and test split; a line says why when the model or the data are not there) and its run
+  config. Every string of a results file is escaped (:mod:`.html`).
 
 Only runs whose status is ``completed`` enter the tables and plots; the CSV lists them all.
 The figures are computed in :mod:`.tables` and drawn in :mod:`.plots`; this module is the command.
@@ -27,6 +36,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mtf_grasp_app.commands.report.html import HTML_FILE, write_html
 from mtf_grasp_app.commands.report.plots import PAPER_SPLITS, plot_accuracy, plot_bytes, plot_partitions
 from mtf_grasp_app.commands.report.tables import (
     GAIN_PAIRS,
@@ -50,11 +60,12 @@ from mtf_grasp_app.commands.report.tables import (
     write_csv,
 )
 from mtf_grasp_app.commands.report.timeline import plot_timeline, table_timeline
+from mtf_grasp_app.errors import ArgumentError
 
 __all__ = ["PAPER_NUMBERS", "PAPER_DATASET", "PAPER_SOURCE_NOTE", "paper_gain", "PAPER_SPLITS", "RunResult",
            "load_results", "mean_std", "format_mean_std", "table_quantity", "table_robots", "table_class",
            "table_topj", "GAIN_PAIRS", "rounds_mean", "paired_gains", "table_gains", "write_csv", "plot_accuracy",
-           "plot_bytes", "plot_partitions", "write_report", "configure_parser", "run"]
+           "plot_bytes", "plot_partitions", "write_html", "write_report", "configure_parser", "run"]
 
 
 def _write_figures(runs: list[RunResult], out: Path, partition_plot: bool, all_partitions: bool
@@ -99,10 +110,13 @@ def _timeline_sections(runs: list[RunResult], out: Path, plots: bool, written: d
 
 
 def write_report(root: Path, out: Path, plots: bool = True, partition_plot: bool = True,
-                 all_partitions: bool = False, timeline: bool = False) -> dict[str, Path]:
+                 all_partitions: bool = False, timeline: bool = False, html: bool = False,
+                 worst: int = 6) -> dict[str, Path]:
     """Write ``report.md``, ``cells.csv`` and the plots for the runs under ``root`` into ``out``.
 
-    ``timeline`` adds each run's timeline table and figure (:func:`_timeline_sections`).
+    ``timeline`` adds each run's timeline table and figure (:func:`_timeline_sections`); ``html``
+    writes ``report.html`` too (:func:`~mtf_grasp_app.commands.report.html.write_html`), with the
+    ``worst`` worst held-out images of each run that has a ``model.pt``.
     """
     runs = load_results(root)
     out.mkdir(parents=True, exist_ok=True)
@@ -110,8 +124,11 @@ def write_report(root: Path, out: Path, plots: bool = True, partition_plot: bool
     done = completed(runs)
     figures = _write_figures(done, out, partition_plot, all_partitions) if plots and done else {}
     sections = ["# MTF-Grasp experiments: report", "", f"Source: `{root}`", "", run_summary(runs), "",
-                "Entries: final grasp accuracy (%) of the global model on the held-out test set, mean ± sample "
-                "std over seeds (n = number of seeds); Table III: each robot's own last local model.", "",
+                "Entries: final grasp accuracy (%) of the global model on the held-out test set, mean ± the "
+                "half-width of the 95% t interval over seeds (t(n-1)·s/√n, s the sample std; one seed: no "
+                "interval), then (seeds×test images per run), or (n=seeds) where the runs did not record their "
+                "test images; Table III: each robot's own last local model. A few seeds give wide intervals: "
+                "with two, t(1) = 12.7.", "",
                 "**The paper's numbers.** " + PAPER_SOURCE_NOTE, ""]
     for title, table in (("Table II — quantity skew β", table_quantity(runs)),
                          ("Table III — low-level robots' local models", table_robots(runs)),
@@ -128,6 +145,8 @@ def write_report(root: Path, out: Path, plots: bool = True, partition_plot: bool
         sections += _timeline_sections(runs, out, plots, written)
     (out / "report.md").write_text("\n".join(sections))
     written["report"] = out / "report.md"
+    if html:
+        written["html"] = write_html(root, runs, out / HTML_FILE, figures=written, plots=plots, worst=worst)
     return written
 
 
@@ -142,14 +161,21 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="draw every split of the paper's grids, not only those of the runs found")
     parser.add_argument("--timeline", action="store_true",
                         help="per run, which robot trained when on which worker: idle-time table and figure")
+    parser.add_argument("--html", action="store_true",
+                        help=f"also write {HTML_FILE}: one self-contained page of the tables, every run's figures, "
+                             "worst cases and config")
+    parser.add_argument("--worst", type=int, default=6, metavar="N",
+                        help="worst held-out images drawn per run in the page (default 6; 0: none)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Write the report and print where."""
+    if args.worst < 0:
+        raise ArgumentError(f"--worst must be >= 0, got {args.worst}")
     out = args.out or Path(args.dir) / "report"
     written = write_report(Path(args.dir), Path(out), plots=not args.no_plots,
                            partition_plot=not args.no_partition_plot, all_partitions=args.all_partitions,
-                           timeline=args.timeline)
+                           timeline=args.timeline, html=args.html, worst=args.worst)
     print((written["report"]).read_text())
     for name, path in written.items():
         print(f"{name}: {path}")
