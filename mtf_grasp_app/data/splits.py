@@ -7,6 +7,10 @@
   object, so this is the "object-wise" protocol.
 
 Both return two sorted ``int64`` index arrays, disjoint and covering ``range(n)``.
+
+For K-fold cross-validation, :func:`fold_indices` cuts ``range(n)`` into K disjoint folds that cover it,
+image-wise (:func:`image_wise_folds`, shuffled with the seed) or object-wise (:func:`object_wise_folds`:
+every view of one object in one fold).
 """
 
 from __future__ import annotations
@@ -15,10 +19,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["image_wise_split", "object_wise_split", "split_indices", "SPLITS"]
+from mtf_grasp_app.data.specs import SPLITS  # the names split_indices accepts
 
-#: Names accepted by :func:`split_indices`.
-SPLITS = ("image-wise", "object-wise")
+__all__ = ["image_wise_split", "object_wise_split", "split_indices", "SPLITS", "FOLD_BY", "fold_indices",
+           "image_wise_folds", "object_wise_folds"]
+
+#: What :func:`fold_indices` keeps together: nothing (images shuffled) or the views of an object.
+FOLD_BY = ("image", "object")
 
 
 def _check_fraction(test_fraction: float) -> None:
@@ -107,3 +114,56 @@ def split_indices(
     if split == "object-wise":
         return object_wise_split(object_ids, test_fraction)
     raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+
+
+def _check_folds(folds: int, units: int, what: str) -> None:
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
+        raise ValueError(f"cross-validation needs at least 2 folds, got {folds!r}")
+    if folds > units:
+        raise ValueError(f"{folds} folds need at least {folds} {what}, got {units}")
+
+
+def image_wise_folds(n: int, folds: int, seed: int) -> list[np.ndarray]:
+    """Cut a seeded shuffle of ``range(n)`` into ``folds`` folds whose sizes differ by at most one.
+
+    Returns
+    -------
+    list of np.ndarray
+        One sorted ``int64`` index array per fold; disjoint, together ``range(n)``.
+    """
+    _check_folds(folds, n, "images")
+    order = np.random.default_rng(seed).permutation(n)
+    return [np.sort(part).astype(np.int64) for part in np.array_split(order, folds)]
+
+
+def object_wise_folds(object_ids: Sequence[str], folds: int, seed: int) -> list[np.ndarray]:
+    """Deal whole objects to ``folds`` folds, every view of one object in the same fold.
+
+    Objects are shuffled with ``seed``, then taken largest first (ties in shuffled order), each into
+    the fold with the fewest images so far (ties: the lowest fold), so fold sizes stay close.
+
+    Returns
+    -------
+    list of np.ndarray
+        One sorted ``int64`` index array per fold; disjoint, together ``range(len(object_ids))``.
+    """
+    views: dict[str, list[int]] = {}
+    for index, obj in enumerate(object_ids):
+        views.setdefault(str(obj), []).append(index)
+    _check_folds(folds, len(views), "objects")
+    objects = [list(views)[i] for i in np.random.default_rng(seed).permutation(len(views))]
+    objects.sort(key=lambda obj: -len(views[obj]))  # stable: the shuffle breaks ties
+    members: list[list[int]] = [[] for _ in range(folds)]
+    for obj in objects:
+        smallest = min(range(folds), key=lambda fold: (len(members[fold]), fold))
+        members[smallest] += views[obj]
+    return [np.array(sorted(part), dtype=np.int64) for part in members]
+
+
+def fold_indices(fold_by: str, object_ids: Sequence[str], folds: int, seed: int) -> list[np.ndarray]:
+    """The folds of ``len(object_ids)`` samples by a name from :data:`FOLD_BY`."""
+    if fold_by == "image":
+        return image_wise_folds(len(object_ids), folds, seed)
+    if fold_by == "object":
+        return object_wise_folds(object_ids, folds, seed)
+    raise ValueError(f"unknown fold-by {fold_by!r}; expected one of {FOLD_BY}")

@@ -23,6 +23,7 @@ from mtf_grasp_app.commands.report import (
     table_topj,
     write_report,
 )
+from mtf_grasp_app.commands.report.tables import format_mean_interval
 from mtf_grasp_app.settings import load_settings
 
 LOW = {"2": 0.0, "3": 0.0, "4": 0.0, "5": 0.0, "6": 0.0}
@@ -30,7 +31,7 @@ LOW = {"2": 0.0, "3": 0.0, "4": 0.0, "5": 0.0, "6": 0.0}
 
 def make_run(root, name, strategy, partitioning, seed, accuracy, *, beta=None, alpha=None, status="completed",
              per_robot=None, num_top=2, lambdas=(0.5, 0.5), rounds=(0.2, 0.4), seconds=None, robots=7,
-             extra=None):
+             extra=None, test_images=None):
     config = {"strategy": strategy, "partitioning": partitioning, "seed": seed, "beta": beta or 0.5,
               "alpha": alpha if alpha is not None else 0.5, "num-top": num_top, "lambda-dds": lambdas[0],
               "lambda-dqs": lambdas[1], "num-server-rounds": len(rounds), "image-size": 32, **(extra or {})}
@@ -45,6 +46,8 @@ def make_run(root, name, strategy, partitioning, seed, accuracy, *, beta=None, a
         "final": None if status != "completed" else {"accuracy": accuracy, "loss": 0.05,
                                                        "per-robot-accuracy": per_robot or {}},
     }
+    if test_images is not None:
+        results["final"]["test-images"] = test_images
     folder = root / name
     folder.mkdir(parents=True)
     (folder / "results.json").write_text(json.dumps(results))
@@ -87,13 +90,44 @@ def test_mean_std_exact():
     assert format_mean_std([]) == "—"
 
 
+def test_mean_interval_cells_by_hand():
+    # three seeds 0.7, 0.8, 0.9: s = 0.1, t(0.975, 2) = 4.303, half-width 4.303 · 0.1 / sqrt(3) = 24.8 points
+    assert format_mean_interval([0.7, 0.8, 0.9], [88, 88, 88]) == "80.0 ± 24.8 (3×88)"
+    assert format_mean_interval([0.7, 0.8, 0.9]) == "80.0 ± 24.8 (n=3)"  # no run recorded its test images
+    assert format_mean_interval([0.7, 0.9], [85, None]) == "80.0 ± 127.1 (2×85)"
+    assert format_mean_interval([0.7, 0.9], [85, 88]) == "80.0 ± 127.1 (2×85–88)"
+    assert format_mean_interval([0.6], [12]) == "60.0 (1×12)"
+    assert format_mean_interval([]) == "—"
+
+
+def test_grids_show_the_interval_and_the_test_images_of_each_cell(tmp_path):
+    root = tmp_path / "grid"
+    for seed, accuracy in enumerate((0.70, 0.80, 0.90)):
+        make_run(root, f"f-s{seed}", "fedavg", "quantity", seed, accuracy, beta=0.5, test_images=88)
+    make_run(root, "m-s0", "mtf-avg", "iid", 0, 0.75, test_images=88)
+    make_run(root, "m-s1", "mtf-avg", "iid", 1, 0.85)  # a run that did not record its test images
+    runs = load_results(root)
+    assert sorted((r.name, r.test_images) for r in runs)[:2] == [("f-s0", 88), ("f-s1", 88)]
+    quantity = table_quantity(runs).splitlines()
+    assert quantity[0].startswith("| Algorithm | β=0.5 (ours, ±95% CI) |")
+    assert quantity[2] == "| FedAvg | 80.0 ± 24.8 (3×88) | 77.14 |"
+    assert table_class(runs).splitlines()[2] == "| IID | 80.0 ± 63.5 (2×88) | 87.14 |"
+    written = write_report(root, tmp_path / "rep", plots=False)
+    assert "95% t interval over seeds" in written["report"].read_text()
+    with written["csv"].open() as handle:
+        rows = {row["cell"]: row for row in csv.DictReader(handle)}
+    assert rows["f-s0"]["test-images"] == "88" and rows["m-s1"]["test-images"] == ""
+
+
 def test_table_ii_layout_and_values(runs_dir):
     lines = table_quantity(load_results(runs_dir)).splitlines()
-    assert lines[0] == "| Algorithm | β=0.5 (ours) | β=0.5 (paper) | β=0.8 (ours) | β=0.8 (paper) |"
-    # the paper's Cornell Table II beside the synthetic runs
-    assert lines[2] == "| FedAvg | 85.0 ± 7.1 | 77.14 | 60.0 (n=1) | 74.20 |"
+    assert lines[0] == ("| Algorithm | β=0.5 (ours, ±95% CI) | β=0.5 (paper) | β=0.8 (ours, ±95% CI) | "
+                        "β=0.8 (paper) |")
+    # the paper's Cornell Table II beside the synthetic runs; two seeds 0.80 and 0.90: s = 0.0707,
+    # t(0.975, 1) = 12.706, half-width 12.706 · 0.0707 / sqrt(2) = 63.5 points
+    assert lines[2] == "| FedAvg | 85.0 ± 63.5 (n=2) | 77.14 | 60.0 (n=1) | 74.20 |"
     # the running beta 0.8 mtf-avg run is left out; the topj runs (j != 2) too
-    assert lines[3] == "| MTF-Grasp-Avg | 90.0 ± 7.1 | 85.72 | — | 81.40 |"
+    assert lines[3] == "| MTF-Grasp-Avg | 90.0 ± 63.5 (n=2) | 85.72 | — | 81.40 |"
     assert len(lines) == 4
 
 
@@ -115,24 +149,25 @@ def test_paper_gain_from_the_papers_tables():
 
 def test_table_iii_low_level_robots(runs_dir):
     lines = table_robots(load_results(runs_dir)).splitlines()
-    assert lines[0] == ("| Robot | β=0.5 FedAvg (ours) | β=0.5 FedAvg (paper) | β=0.5 MTF-Grasp-Avg (ours) | "
-                        "β=0.5 MTF-Grasp-Avg (paper) | β=0.8 FedAvg (ours) | β=0.8 FedAvg (paper) | "
-                        "β=0.8 MTF-Grasp-Avg (ours) | β=0.8 MTF-Grasp-Avg (paper) |")
+    assert lines[0] == ("| Robot | β=0.5 FedAvg (ours, ±95% CI) | β=0.5 FedAvg (paper) | "
+                        "β=0.5 MTF-Grasp-Avg (ours, ±95% CI) | β=0.5 MTF-Grasp-Avg (paper) | "
+                        "β=0.8 FedAvg (ours, ±95% CI) | β=0.8 FedAvg (paper) | "
+                        "β=0.8 MTF-Grasp-Avg (ours, ±95% CI) | β=0.8 MTF-Grasp-Avg (paper) |")
     assert [line.split(" | ")[0] for line in lines[2:]] == ["| R3", "| R4", "| R5", "| R6", "| R7"]
-    assert lines[2] == "| R3 | 40.0 ± 14.1 | 82.80 | 65.0 ± 7.1 | 92.80 | — | 80.00 | — | 82.80 |"
-    assert lines[3].startswith("| R4 | 40.0 ± 0.0 | 78.10 | 70.0 ± 0.0 | 84.60 |")
+    assert lines[2] == "| R3 | 40.0 ± 127.1 (n=2) | 82.80 | 65.0 ± 63.5 (n=2) | 92.80 | — | 80.00 | — | 82.80 |"
+    assert lines[3].startswith("| R4 | 40.0 ± 0.0 (n=2) | 78.10 | 70.0 ± 0.0 (n=2) | 84.60 |")
 
 
 def test_table_iv_and_topj(runs_dir):
     runs = load_results(runs_dir)
     lines = table_class(runs).splitlines()
-    assert lines[0] == ("| Distribution | FedAvg (ours) | FedAvg (paper) | MTF-Grasp-Avg (ours) | "
+    assert lines[0] == ("| Distribution | FedAvg (ours, ±95% CI) | FedAvg (paper) | MTF-Grasp-Avg (ours, ±95% CI) | "
                         "MTF-Grasp-Avg (paper) |")
     assert lines[2:] == ["| IID | 70.0 (n=1) | 87.14 | 75.0 (n=1) | 87.14 |",
                          "| α=0.5 | — | 82.80 | 50.0 (n=1) | 84.80 |",
-                         "| α=0 | 30.0 ± 14.1 | 72.13 | — | 76.70 |"]
+                         "| α=0 | 30.0 ± 127.1 (n=2) | 72.13 | — | 76.70 |"]
     topj = table_topj(runs).splitlines()
-    assert topj[0] == "| β=0.8: j | λ_DDS=1, λ_DQS=0 | λ_DDS=0, λ_DQS=1 |"
+    assert topj[0] == "| β=0.8: j (ours, ±95% CI) | λ_DDS=1, λ_DQS=0 | λ_DDS=0, λ_DQS=1 |"
     assert topj[2:] == ["| 1 | 55.0 (n=1) | — |", "| 3 | — | 65.0 (n=1) |"]
 
 
@@ -246,8 +281,9 @@ def test_gains_are_paired_by_seed(tmp_path):
     assert early == pytest.approx([0.2, 0.1])
     table = table_gains(runs)
     lines = table.splitlines()
-    assert lines[0] == ("| Setting | MTF-Grasp-Avg − FedAvg: final | MTF-Grasp-Avg − FedAvg: final (paper) | "
-                        "MTF-Grasp-Avg − FedAvg: rounds 1–5 |")
-    assert lines[2] == "| β=0.7 | +4.0 ± 1.4 (n=2) | +4.42 | +15.0 ± 7.1 (n=2) |"
+    assert lines[0] == ("| Setting | MTF-Grasp-Avg − FedAvg: final (ours, ±95% CI) | "
+                        "MTF-Grasp-Avg − FedAvg: final (paper) | MTF-Grasp-Avg − FedAvg: rounds 1–5 (ours, ±95% CI) |")
+    # gains 0.05 and 0.03: s = 0.01414, half-width t(0.975, 1) · s / sqrt(2) = 12.706 · 0.01 = 12.7 points
+    assert lines[2] == "| β=0.7 | +4.0 ± 12.7 (n=2) | +4.42 | +15.0 ± 63.5 (n=2) |"
     assert len(lines) == 3  # the IID FedNova run has no MTF-Grasp-Nova partner and no pair column
 

@@ -15,11 +15,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mtf_grasp_app.errors import DataError
+from mtf_grasp_app.grasp.stats import mean_interval
 from mtf_grasp_app.settings import ConfigError, RunSettings, load_settings
 
 __all__ = ["PAPER_NUMBERS", "PAPER_DATASET", "PAPER_SOURCE_NOTE", "STRATEGY_NAMES", "STRATEGY_ORDER",
            "STRATEGY_COLOURS", "DEFAULT_SETTINGS", "RunResult", "settings_from_config", "load_results", "completed",
-           "to_float", "mean_std", "format_mean_std", "setting_label", "table_quantity", "table_robots", "table_class",
+           "to_float", "mean_std", "format_mean_std", "format_mean_interval", "OURS", "setting_label",
+           "table_quantity", "table_robots", "table_class",
            "table_topj", "GAIN_PAIRS", "paper_gain", "rounds_mean", "paired_gains", "table_gains", "run_summary",
            "CSV_FIELDS", "write_csv"]
 
@@ -86,6 +89,7 @@ class RunResult:
     per_robot: dict[str, float | None]
     tiers: dict[str, str]
     wall_seconds: float | None
+    test_images: int | None = None  # images the final accuracy rests on (results.json's final "test-images")
 
     @property
     def strategy(self) -> str:
@@ -128,6 +132,11 @@ def to_float(value: object) -> float:
         return float("nan")
 
 
+def _count(value: object) -> int | None:
+    """A positive integer count of a results file, or None (missing, or not a count)."""
+    return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else None
+
+
 def settings_from_config(config: Mapping[str, object]) -> RunSettings:
     """The settings a run used, from the config its ``results.json`` records.
 
@@ -155,11 +164,11 @@ def _wall_seconds(cell_json: Path) -> float | None:
 def _run_result(path: Path, data: dict[str, Any]) -> RunResult:
     """One parsed ``results.json`` as a RunResult (``path`` names it in errors)."""
     if not isinstance(data.get("config"), dict):
-        raise ValueError(f"{path}: no 'config' object; not a results.json of mtf-grasp")
+        raise DataError(f"{path}: no 'config' object; not a results.json of mtf-grasp")
     try:
         settings = settings_from_config(data["config"])
     except ConfigError as err:
-        raise ValueError(f"{path}: {err}") from err
+        raise DataError(f"{path}: {err}") from err
     final = data.get("final") or {}
     initial = data.get("initial")
     return RunResult(
@@ -175,6 +184,7 @@ def _run_result(path: Path, data: dict[str, Any]) -> RunResult:
                    for k, v in (final.get("per-robot-accuracy") or {}).items()},
         tiers={str(row.get("partition-id")): str(row.get("tier")) for row in data.get("ranking") or []},
         wall_seconds=_wall_seconds(path.parent / "cell.json"),
+        test_images=_count(final.get("test-images")),
     )
 
 
@@ -191,16 +201,17 @@ def load_results(root: Path) -> list[RunResult]:
     """
     root = Path(root).expanduser()
     if not root.is_dir():
-        raise FileNotFoundError(f"report: no folder {root}")
+        raise FileNotFoundError(f"no folder {root}: give the folder of an experiments grid or of one run")
     paths = sorted(p for p in root.rglob("results.json") if "flower" not in p.relative_to(root).parts[:-1])
     if not paths:
-        raise FileNotFoundError(f"report: no results.json under {root}")
+        raise FileNotFoundError(f"no results.json under {root}: give the folder of an experiments grid or of one "
+                                "run (mtf-grasp experiments --out, or a run's output-dir/run-name)")
     runs = []
     for path in paths:
         try:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: not valid JSON ({err})") from err
+            raise DataError(f"{path}: not valid JSON ({err})") from err
         runs.append(_run_result(path, data))
     return runs
 
@@ -224,6 +235,33 @@ def format_mean_std(values: Sequence[float]) -> str:
     if n == 1:
         return f"{100 * mean:.1f} (n=1)"
     return f"{100 * mean:.1f} ± {100 * std:.1f}"
+
+
+#: What the entries of "ours" are, said in the header of every grid that shows them.
+OURS = "ours, ±95% CI"
+
+
+def format_mean_interval(values: Sequence[float], images: Iterable[int | None] = ()) -> str:
+    """Accuracy fractions as ``"85.0 ± 12.7 (2×88)"`` percent: mean ± 95 % t interval over seeds.
+
+    The half-width is Student's t interval of the mean of the finite values
+    (:func:`~mtf_grasp_app.grasp.stats.mean_interval`: ``t(n-1) · s / sqrt(n)``, 12.7 × s / sqrt(2) for two
+    seeds). The bracket is seeds × test images per run (``images``: what each run recorded;
+    ``85–88`` where they differ), ``n=2`` where no run recorded its count; one value shows no interval.
+    """
+    mean, half, n = mean_interval(values)
+    if n == 0:
+        return "—"
+    counts = sorted({count for count in images if count is not None})
+    size = f"{n}×{counts[0]}" if len(counts) == 1 else f"{n}×{counts[0]}–{counts[-1]}" if counts else f"n={n}"
+    if n == 1:
+        return f"{100 * mean:.1f} ({size})"
+    return f"{100 * mean:.1f} ± {100 * half:.1f} ({size})"
+
+
+def _accuracy_cell(runs: Sequence[RunResult]) -> str:
+    """The final global accuracy of ``runs`` (one per seed) as :func:`format_mean_interval`."""
+    return format_mean_interval([r.final_accuracy for r in runs], [r.test_images for r in runs])
 
 
 def _paper(key: tuple[object, ...]) -> str:
@@ -257,12 +295,12 @@ def table_quantity(runs: Sequence[RunResult], dataset: str = "synthetic") -> str
         return None
     betas = sorted({r.setting[1] for r in runs})
     strategies = [s for s in STRATEGY_ORDER if any(r.strategy == s for r in runs)]
-    header = ["Algorithm"] + [h for b in betas for h in (f"β={b:g} (ours)", f"β={b:g} (paper)")]
+    header = ["Algorithm"] + [h for b in betas for h in (f"β={b:g} ({OURS})", f"β={b:g} (paper)")]
     rows = []
     for s in strategies:
         row = [STRATEGY_NAMES[s]]
         for b in betas:
-            row.append(format_mean_std([r.final_accuracy for r in _select(runs, s, ("quantity", b))]))
+            row.append(_accuracy_cell(_select(runs, s, ("quantity", b))))
             row.append(_paper(("II", dataset, s, b)))
         rows.append(row)
     return _markdown(header, rows)
@@ -293,7 +331,7 @@ def table_robots(runs: Sequence[RunResult], dataset: str = "synthetic", betas: S
         return None
     present = [b for b in betas if any(r.setting[1] == b for r in runs)]
     header = ["Robot"] + [h for b in present for s in strategies
-                          for h in (f"β={b:g} {STRATEGY_NAMES[s]} (ours)", f"β={b:g} {STRATEGY_NAMES[s]} (paper)")]
+                          for h in (f"β={b:g} {STRATEGY_NAMES[s]} ({OURS})", f"β={b:g} {STRATEGY_NAMES[s]} (paper)")]
     robots = sorted({k for b in present for k in _low_level_robots(runs, b)},
                     key=lambda k: int(k) if k.isdigit() else 0)
     rows = []
@@ -303,7 +341,7 @@ def table_robots(runs: Sequence[RunResult], dataset: str = "synthetic", betas: S
             low = set(_low_level_robots(runs, b))
             for s in strategies:
                 values = [r.per_robot.get(robot) for r in _select(runs, s, ("quantity", b))] if robot in low else []
-                row.append(format_mean_std([v for v in values if v is not None]))
+                row.append(format_mean_interval([v for v in values if v is not None]))
                 row.append(_paper(("III", dataset, s, b, robot)))
         rows.append(row)
     return _markdown(header, rows)
@@ -324,13 +362,13 @@ def table_class(runs: Sequence[RunResult], dataset: str = "synthetic") -> str | 
         return None
     settings = sorted({r.setting for r in runs}, key=lambda s: (s[0] != "iid", -(s[1] or 0.0)))
     strategies = [s for s in STRATEGY_ORDER if any(r.strategy == s for r in runs)]
-    header = ["Distribution"] + [h for s in strategies for h in (f"{STRATEGY_NAMES[s]} (ours)",
+    header = ["Distribution"] + [h for s in strategies for h in (f"{STRATEGY_NAMES[s]} ({OURS})",
                                                                  f"{STRATEGY_NAMES[s]} (paper)")]
     rows = []
     for setting in settings:
         row = [setting_label(setting)]
         for s in strategies:
-            row.append(format_mean_std([r.final_accuracy for r in _select(runs, s, setting)]))
+            row.append(_accuracy_cell(_select(runs, s, setting)))
             row.append(_paper(("IV", dataset, s, setting_label(setting))))
         rows.append(row)
     return _markdown(header, rows)
@@ -346,11 +384,11 @@ def table_topj(runs: Sequence[RunResult]) -> str | None:
     for setting in sorted(swept):
         chosen = [r for r in runs if r.setting == setting]
         lambdas = sorted({r.lambdas for r in chosen}, reverse=True)
-        header = [f"{setting_label(setting)}: j"] + [f"λ_DDS={a:g}, λ_DQS={b:g}" for a, b in lambdas]
+        header = [f"{setting_label(setting)}: j ({OURS})"] + [f"λ_DDS={a:g}, λ_DQS={b:g}" for a, b in lambdas]
         rows = []
         for j in sorted({r.num_top for r in chosen}):
-            rows.append([str(j)] + [format_mean_std([r.final_accuracy for r in chosen
-                                                     if r.num_top == j and r.lambdas == lam]) for lam in lambdas])
+            rows.append([str(j)] + [_accuracy_cell([r for r in chosen if r.num_top == j and r.lambdas == lam])
+                                    for lam in lambdas])
         parts.append(_markdown(header, rows))
     return "\n\n".join(parts)
 
@@ -359,7 +397,7 @@ def table_topj(runs: Sequence[RunResult]) -> str | None:
 _CSV_SETTING_KEYS = ("strategy", "partitioning", "beta", "alpha", "num-top", "lambda-dds", "lambda-dqs", "seed",
                      "num-server-rounds", "top-epochs", "low-epochs", "local-epochs", "image-size")
 CSV_FIELDS = ("cell", "status", *_CSV_SETTING_KEYS,
-              "initial-accuracy", "final-accuracy", "final-loss", "best-accuracy", "rounds",
+              "initial-accuracy", "final-accuracy", "final-loss", "test-images", "best-accuracy", "rounds",
               "logical-bytes-per-round", "physical-bytes-per-round", "seconds-per-round", "wall-seconds",
               "per-robot-accuracy", "tiers")
 
@@ -380,6 +418,7 @@ def _row(r: RunResult) -> dict[str, object]:
         "initial-accuracy": "" if r.initial_accuracy is None else r.initial_accuracy,
         "final-accuracy": r.final_accuracy,
         "final-loss": r.final_loss,
+        "test-images": "" if r.test_images is None else r.test_images,
         "best-accuracy": max(finite) if finite else "",
         "rounds": len(r.rounds),
         "logical-bytes-per-round": mean_std(logical)[0] if r.rounds else "",
@@ -428,10 +467,11 @@ def paired_gains(runs: Sequence[RunResult], tiered: str, vanilla: str, setting: 
 
 
 def _format_gain(values: Sequence[float]) -> str:
-    mean, std, n = mean_std(values)
+    """Paired differences as ``"+4.0 ± 12.7 (n=2)"`` points: mean ± 95 % t interval over seeds."""
+    mean, half, n = mean_interval(values)
     if n == 0:
         return "—"
-    spread = f" ± {100 * std:.1f}" if n > 1 else ""
+    spread = f" ± {100 * half:.1f}" if n > 1 else ""
     return f"{100 * mean:+.1f}{spread} (n={n})"
 
 
@@ -456,7 +496,7 @@ def table_gains(runs: Sequence[RunResult], early_rounds: tuple[int, int] = (1, 5
     pairs = [(t, v) for t, v in GAIN_PAIRS if any(r.strategy == t for r in done) and any(r.strategy == v for r in done)]
     for tiered, vanilla in pairs:
         name = f"{STRATEGY_NAMES[tiered]} − {STRATEGY_NAMES[vanilla]}"
-        header += [f"{name}: final", f"{name}: final (paper)", f"{name}: rounds {first}–{last}"]
+        header += [f"{name}: final ({OURS})", f"{name}: final (paper)", f"{name}: rounds {first}–{last} ({OURS})"]
     rows = []
     for setting in settings:
         cells, measured = [], False
