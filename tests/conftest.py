@@ -48,6 +48,23 @@ def jacquard_dir() -> Path:
     return path
 
 
+def shared_real_dir() -> Path:
+    """Folder of more genuine Cornell/Jacquard images (never copied into the project; tests copy into tmp dirs).
+
+    ``MTF_GRASP_SHARED_REAL`` overrides the default ``<repo>/../shared/real``.
+    """
+    return Path(os.environ.get("MTF_GRASP_SHARED_REAL", REPO_ROOT.parent / "shared" / "real"))
+
+
+@pytest.fixture(scope="session")
+def real_cornell_dir() -> Path:
+    """``shared/real/cornell``: 49 genuine Cornell images in ``01/`` (skips when absent)."""
+    path = shared_real_dir() / "cornell"
+    if not (path / "01").is_dir():
+        pytest.skip(f"real Cornell images not found at {path}")
+    return path
+
+
 # Small class counts keep tests fast; 4 views per class, 7 classes.
 TINY_CLASS_COUNTS = (4, 4, 4, 4, 4, 4, 4)
 

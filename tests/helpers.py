@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -75,3 +77,30 @@ def assert_labels_drawable_on_the_object(view: SyntheticView, labels: np.ndarray
         grasp = Grasp.from_corners(corners)
         assert view.mask[int(round(grasp.y)), int(round(grasp.x))], view.description
         assert grasp.length <= MAX_OPENING
+
+
+def cornell_as_robot_folder(cornell_folder: Path, out: Path, depth_format: str = "png",
+                            sample_ids: list[str] | None = None) -> list[str]:
+    """Write Cornell images (``pcdXXXXr.png``, ``d.tiff``, ``cpos.txt``) into ``out`` in the robot-folder layout.
+
+    ``depth_format``: ``"png"`` the depth in whole millimetres as a 16-bit PNG (0 where the TIFF holds no
+    valid depth), ``"tiff"`` / ``"npy"`` the TIFF's float32 metres unchanged. The RGB PNG and the rectangle
+    file are copied as they are, a ``categories.csv`` beside the images too. Returns the sample ids written.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    ids = sample_ids or sorted(p.name[:-len("r.png")] for p in cornell_folder.glob("pcd*r.png"))
+    for sample_id in ids:
+        shutil.copyfile(cornell_folder / f"{sample_id}r.png", out / f"{sample_id}_rgb.png")
+        shutil.copyfile(cornell_folder / f"{sample_id}cpos.txt", out / f"{sample_id}_grasps.cornell.txt")
+        metres = cv2.imread(str(cornell_folder / f"{sample_id}d.tiff"), cv2.IMREAD_UNCHANGED)
+        if depth_format == "png":
+            valid = np.isfinite(metres) & (metres > 0)
+            millimetres = np.where(valid, np.round(np.where(valid, metres, 0) * 1000.0), 0).astype(np.uint16)
+            assert cv2.imwrite(str(out / f"{sample_id}_depth.png"), millimetres)
+        elif depth_format == "tiff":
+            assert cv2.imwrite(str(out / f"{sample_id}_depth.tiff"), metres)
+        else:
+            np.save(out / f"{sample_id}_depth.npy", metres)
+    if (cornell_folder / "categories.csv").is_file():
+        shutil.copyfile(cornell_folder / "categories.csv", out / "categories.csv")
+    return ids

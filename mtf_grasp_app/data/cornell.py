@@ -10,7 +10,9 @@ Layout read (see ``docs/data.md``)::
     root/z.txt                  optional, Cornell's per-rectangle object table (object ids)
     root/backgrounds/...        ignored
 
-Images are found by the name ``pcdXXXXr.png`` in any sub-folder of ``root``.
+Images are found by the name ``pcdXXXXr.png`` in any sub-folder of ``root``, linked folders
+included (:func:`~mtf_grasp_app.data.walk.walk_files`: ``root/01 -> /disks/cornell/01`` is read, a link
+cycle is not followed round).
 """
 
 from __future__ import annotations
@@ -24,8 +26,10 @@ import numpy as np
 from mtf_grasp_app.data.annotations import drawable_in_image, png_shape, warn_left_out
 from mtf_grasp_app.data.categories import object_ids_from_z_txt
 from mtf_grasp_app.data.samples import SampleFiles
+from mtf_grasp_app.data.walk import walk_files
+from mtf_grasp_app.errors import DataError
 
-__all__ = ["read_cornell", "read_rectangles"]
+__all__ = ["find_cornell_images", "read_cornell", "read_cornell_sample", "read_rectangles"]
 
 logger = logging.getLogger(__name__)
 
@@ -68,18 +72,18 @@ def read_rectangles(path: Path, image_shape: tuple[int, int] | None = None) -> t
         if not parts:
             continue
         if len(parts) != 2:
-            raise ValueError(f"{path}:{line_number}: expected 'x y', got {line.strip()!r}")
+            raise DataError(f"{path}:{line_number}: expected 'x y', got {line.strip()!r}")
         try:
             x, y = float(parts[0]), float(parts[1])
         except ValueError:
-            raise ValueError(
+            raise DataError(
                 f"{path}:{line_number}: expected two numbers 'x y', got {line.strip()!r}"
             ) from None
         points.append((x, y))
         line_numbers.append(line_number)
     if len(points) % 4:
         first_incomplete = line_numbers[len(points) - len(points) % 4]
-        raise ValueError(
+        raise DataError(
             f"{path}:{first_incomplete}: incomplete rectangle ({len(points) % 4} of 4 corner lines);"
             f" the file has {len(points)} corner lines, not a multiple of 4"
         )
@@ -122,7 +126,7 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"Cornell dataset folder not found: {root}")
-    rgb_paths = _find_rgb_images(root)
+    rgb_paths = find_cornell_images(root)
     if z_txt is None and (root / "z.txt").is_file():
         z_txt = root / "z.txt"
     object_ids = object_ids_from_z_txt(z_txt) if z_txt is not None else {}
@@ -130,7 +134,7 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
     records: list[SampleFiles] = []
     n_left_out = 0
     for sample_id in sorted(rgb_paths):
-        record = _read_sample(sample_id, rgb_paths[sample_id], object_ids)
+        record = read_cornell_sample(sample_id, rgb_paths[sample_id], object_ids)
         if record is None:
             n_left_out += 1
         else:
@@ -146,8 +150,8 @@ def read_cornell(root: Path, z_txt: Path | None = None) -> list[SampleFiles]:
     return records
 
 
-def _find_rgb_images(root: Path) -> dict[str, Path]:
-    """``sample_id -> pcdXXXXr.png`` under ``root`` (any depth, ``backgrounds/`` left out).
+def find_cornell_images(root: Path) -> dict[str, Path]:
+    """``sample_id -> pcdXXXXr.png`` under ``root`` (any depth, linked folders followed, ``backgrounds/`` left out).
 
     Raises
     ------
@@ -155,25 +159,32 @@ def _find_rgb_images(root: Path) -> dict[str, Path]:
         An id appears twice, or there is no such image at all.
     """
     rgb_paths: dict[str, Path] = {}
-    for rgb_path in sorted(root.rglob("pcd*r.png")):
-        if _IGNORED_FOLDERS.intersection(rgb_path.relative_to(root).parts[:-1]):
-            continue
+    for rgb_path in walk_files(root, skip_folders=_IGNORED_FOLDERS):
         match = _RGB_NAME.match(rgb_path.name)
         if match is None:
             continue
         sample_id = f"pcd{match.group(1)}"
         if sample_id in rgb_paths:
-            raise ValueError(
+            raise DataError(
                 f"sample {sample_id} appears twice: {rgb_paths[sample_id]} and {rgb_path}"
             )
         rgb_paths[sample_id] = rgb_path
     if not rgb_paths:
-        raise ValueError(f"no Cornell images (pcdXXXXr.png) found under {root}")
+        raise DataError(f"no Cornell images (pcdXXXXr.png) found under {root}: give data-dir a folder in Cornell's "
+                        "layout (pcdXXXXr.png, pcdXXXXd.tiff or pcdXXXX.txt, pcdXXXXcpos.txt)")
     return rgb_paths
 
 
-def _read_sample(sample_id: str, rgb_path: Path, object_ids: dict[str, str]) -> SampleFiles | None:
-    """The record of one image, or None (with a warning) when it has no usable positive."""
+def read_cornell_sample(sample_id: str, rgb_path: Path, object_ids: dict[str, str]) -> SampleFiles | None:
+    """The record of one image (its ``cpos.txt`` read), or None (with a warning) when it has no usable positive.
+
+    Raises
+    ------
+    FileNotFoundError
+        Its ``cpos.txt`` or its depth source is missing.
+    ValueError
+        Its ``cpos.txt`` is malformed (the message names the file and line).
+    """
     grasps = _read_positives(rgb_path.parent / f"{sample_id}cpos.txt", sample_id, png_shape(rgb_path))
     if grasps is None:
         return None

@@ -5,7 +5,13 @@ Readers (:mod:`mtf_grasp_app.data.cornell`, :mod:`mtf_grasp_app.data.jacquard`) 
 
 * depth TIFFs (Cornell's ``pcdXXXXd.tiff``, uncompressed; Jacquard's LZW-compressed
   ``*_perfect_depth.tiff`` / ``*_stereo_depth.tiff``; the synthetic data's LZW TIFFs) are read
-  with OpenCV (``cv2.IMREAD_UNCHANGED`` keeps the float32 samples);
+  with OpenCV (``cv2.IMREAD_UNCHANGED`` keeps the float32 samples); they hold floating-point metres,
+  and a TIFF of integers (millimetres, most likely) is refused rather than read as metres;
+* 16-bit PNGs (a robot folder's ``<name>_depth.png``, :mod:`mtf_grasp_app.data.folder`) hold
+  millimetres, as RealSense and Azure Kinect tools save depth, 0 where the camera had no reading;
+  they are divided by 1000, so a scene gives the network the same input as a metre TIFF of it (to
+  the 0.5 mm rounding of the PNG);
+* ``.npy`` arrays (a robot folder's ``<name>_depth.npy``) hold floating-point metres, ``(H, W)``;
 * Cornell point clouds (``pcdXXXX.txt``, PCD v0.7 ASCII) are turned into a depth image: each point's
   ``index`` gives its pixel (row = index // 640, col = index % 640) and its depth is the distance
   ``sqrt(x² + y² + z²) / 1000`` m;
@@ -22,12 +28,18 @@ import cv2
 import numpy as np
 
 from mtf_grasp_app.data.samples import SampleFiles
+from mtf_grasp_app.errors import DataError
 
 __all__ = [
     "CORNELL_IMAGE_SHAPE",
     "depth_from_pointcloud",
     "fill_missing_depth",
+    "DEPTH_SUFFIXES",
+    "MILLIMETRES_PER_METRE",
     "load_rgbd",
+    "read_depth",
+    "read_depth_npy",
+    "read_depth_png",
     "read_depth_tiff",
     "read_rgb",
 ]
@@ -39,6 +51,12 @@ CORNELL_IMAGE_SHAPE = (480, 640)
 
 # Navier-Stokes inpainting neighbourhood (pixels); holes are filled from their rim inwards.
 _INPAINT_RADIUS = 1
+
+#: A 16-bit depth PNG's unit is the millimetre.
+MILLIMETRES_PER_METRE = 1000.0
+#: Depth file suffixes :func:`read_depth` reads, and the unit each holds.
+DEPTH_SUFFIXES = {".png": "16-bit millimetres", ".tiff": "float metres", ".tif": "float metres",
+                  ".npy": "float metres"}
 
 
 def _imread(path: Path, flag: int, what: str) -> np.ndarray:
@@ -56,7 +74,7 @@ def _imread(path: Path, flag: int, what: str) -> np.ndarray:
         raise FileNotFoundError(f"{what} not found: {path}")
     image = cv2.imread(str(path), flag)
     if image is None:
-        raise ValueError(f"cannot decode {what} {path}")
+        raise DataError(f"cannot decode {what} {path}")
     return image
 
 
@@ -87,8 +105,76 @@ def read_depth_tiff(path: Path) -> np.ndarray:
     # IMREAD_UNCHANGED keeps the float32 samples (the default flag would convert to 8-bit BGR).
     depth = _imread(path, cv2.IMREAD_UNCHANGED, "depth image")
     if depth.ndim != 2:
-        raise ValueError(f"depth image {path} has shape {depth.shape}, expected one channel (H, W)")
+        raise DataError(f"depth image {path} has shape {depth.shape}, expected one channel (H, W)")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise DataError(f"depth image {path} holds {depth.dtype} integers: a depth TIFF must hold metres as floats"
+                         " (save millimetres as a 16-bit PNG instead)")
     return fill_missing_depth(depth.astype(np.float32, copy=False), source=path)
+
+
+def read_depth_png(path: Path) -> np.ndarray:
+    """Read a 16-bit single-channel depth PNG in millimetres as float32 metres, missing pixels (0) filled.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``path`` does not exist.
+    ValueError
+        OpenCV cannot decode it, it is not a single-channel 16-bit PNG, or every pixel is 0.
+    """
+    raw = _imread(path, cv2.IMREAD_UNCHANGED, "depth image")
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        channels = 1 if raw.ndim == 2 else raw.shape[2]
+        raise DataError(f"depth image {path} is a {channels}-channel {raw.dtype} PNG, expected one 16-bit channel"
+                         " of millimetres")
+    metres = (raw.astype(np.float64) / MILLIMETRES_PER_METRE).astype(np.float32)
+    return fill_missing_depth(metres, source=path)
+
+
+def read_depth_npy(path: Path) -> np.ndarray:
+    """Read an ``(H, W)`` floating-point ``.npy`` array of metres as float32, missing pixels filled.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``path`` does not exist.
+    ValueError
+        It is no ``.npy`` array, not two-dimensional, not floating-point, or holds no valid depth.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"depth image not found: {path}")
+    try:
+        depth = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as error:
+        raise DataError(f"cannot read depth array {path}: {error}") from None
+    if not isinstance(depth, np.ndarray) or depth.ndim != 2:
+        raise DataError(f"depth array {path} has shape {getattr(depth, 'shape', None)}, expected (H, W)")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise DataError(f"depth array {path} holds {depth.dtype} values: it must hold metres as floats"
+                         " (save millimetres as a 16-bit PNG instead)")
+    return fill_missing_depth(depth.astype(np.float32), source=path)
+
+
+def read_depth(path: Path) -> np.ndarray:
+    """Read a depth file by its suffix (:data:`DEPTH_SUFFIXES`) as float32 metres, missing pixels filled.
+
+    ``.png``: 16-bit millimetres (:func:`read_depth_png`); ``.npy``: float metres (:func:`read_depth_npy`);
+    ``.tiff`` / ``.tif`` and anything else: a float TIFF of metres (:func:`read_depth_tiff`).
+
+    Raises
+    ------
+    FileNotFoundError
+        ``path`` does not exist.
+    ValueError
+        As the reader of its format.
+    """
+    suffix = Path(path).suffix.lower()
+    if suffix == ".png":
+        return read_depth_png(path)
+    if suffix == ".npy":
+        return read_depth_npy(path)
+    return read_depth_tiff(path)
 
 
 def depth_from_pointcloud(path: Path, shape: tuple[int, int] = CORNELL_IMAGE_SHAPE) -> np.ndarray:
@@ -140,18 +226,18 @@ def _read_pcd_header(path: Path, lines: list[str]) -> tuple[list[str], int]:
             fields = rest.split()
         elif key == "DATA":
             if rest.strip().lower() != "ascii":
-                raise ValueError(
+                raise DataError(
                     f"{path}:{line_number}: only 'DATA ascii' point clouds are supported"
                 )
             data_start = line_number  # 0-based index of the first data line
             break
     if data_start is None:
-        raise ValueError(f"{path}: no 'DATA ascii' line, not a PCD ASCII point cloud")
+        raise DataError(f"{path}: no 'DATA ascii' line, not a PCD ASCII point cloud")
     if fields is None:
         fields = ["x", "y", "z", "rgb", "index"]  # Cornell's layout
     missing_fields = [name for name in ("x", "y", "z", "index") if name not in fields]
     if missing_fields:
-        raise ValueError(
+        raise DataError(
             f"{path}: FIELDS line lacks {', '.join(missing_fields)} (has {' '.join(fields)})"
         )
     return fields, data_start
@@ -191,7 +277,7 @@ def _project_points(
     bad = (index < 0) | (index >= rows * cols) | (index != np.floor(index))
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
-        raise ValueError(
+        raise DataError(
             f"{path}: point {first + 1} has index {index[first]!r}, outside a {rows}x{cols} image"
         )
     depth = np.zeros(rows * cols, dtype=np.float32)
@@ -211,10 +297,10 @@ def _raise_first_bad_pcd_line(path: Path, lines: list[str], data_start: int, n_f
         except ValueError:
             parts = []
         if len(parts) != n_fields:
-            raise ValueError(
+            raise DataError(
                 f"{path}:{data_start + offset + 1}: expected {n_fields} numbers, got {line.strip()!r}"
             )
-    raise ValueError(f"{path}: malformed point data")  # pragma: no cover - the loop always finds one
+    raise DataError(f"{path}: malformed point data")  # pragma: no cover - the loop always finds one
 
 
 def fill_missing_depth(depth: np.ndarray, source: Path | str = "<array>") -> np.ndarray:
@@ -233,7 +319,7 @@ def fill_missing_depth(depth: np.ndarray, source: Path | str = "<array>") -> np.
     if not missing.any():
         return depth
     if missing.all():
-        raise ValueError(f"{source}: no pixel holds a valid depth")
+        raise DataError(f"{source}: no pixel holds a valid depth")
     scale = float(np.max(depth[~missing]))
     normalised = np.where(missing, 0.0, depth / scale).astype(np.float32)
     # A one-pixel border lets holes touching the image edge be filled like interior ones.
@@ -243,7 +329,7 @@ def fill_missing_depth(depth: np.ndarray, source: Path | str = "<array>") -> np.
     result = np.where(missing, filled * scale, depth).astype(np.float32)
     logger.debug("%s: inpainted %d missing depth pixel(s)", source, int(missing.sum()))
     if not np.isfinite(result).all():  # pragma: no cover - inpainting of finite data is finite
-        raise ValueError(f"{source}: depth inpainting left non-finite pixels")
+        raise DataError(f"{source}: depth inpainting left non-finite pixels")
     return result
 
 
@@ -266,7 +352,7 @@ def load_rgbd(record: SampleFiles) -> tuple[np.ndarray, np.ndarray]:
     """
     rgb = read_rgb(record.rgb_path)
     if record.depth_path is not None:
-        depth = read_depth_tiff(record.depth_path)
+        depth = read_depth(record.depth_path)
         depth_source = record.depth_path
     elif record.pointcloud_path is not None:
         depth = depth_from_pointcloud(record.pointcloud_path, shape=rgb.shape[:2])
@@ -274,7 +360,7 @@ def load_rgbd(record: SampleFiles) -> tuple[np.ndarray, np.ndarray]:
     else:
         raise ValueError(f"sample {record.sample_id}: neither depth_path nor pointcloud_path is set")
     if depth.shape != rgb.shape[:2]:
-        raise ValueError(
+        raise DataError(
             f"sample {record.sample_id}: depth {depth_source} is {depth.shape[1]}x{depth.shape[0]}"
             f" but RGB {record.rgb_path} is {rgb.shape[1]}x{rgb.shape[0]}"
         )

@@ -14,6 +14,9 @@ screen, hence ``angle = -radians(theta)``. ``opening`` is the gripper opening (o
 ``jaw`` the jaw size (our ``width``). Each (x, y, theta, opening) appears once per jaw size; every
 line is kept as its own ground-truth rectangle; a line that cannot lie on the view's image
 (centre off it, or longer than its diagonal) is left out with a warning.
+
+An object folder may be a symbolic link (``root/<shapenet-id> -> /disks/jacquard/<shapenet-id>``), and
+so may ``root`` itself: the views are one folder below ``root``, so there is no link cycle to guard.
 """
 
 from __future__ import annotations
@@ -27,9 +30,11 @@ import numpy as np
 
 from mtf_grasp_app.data.annotations import drawable_in_image, png_shape, warn_left_out
 from mtf_grasp_app.data.samples import SampleFiles
+from mtf_grasp_app.errors import DataError
 from mtf_grasp_app.grasp.geometry import Grasp, wrap_angle
 
-__all__ = ["jacquard_line_to_grasp", "read_jacquard", "read_jacquard_grasps"]
+__all__ = ["find_jacquard_views", "jacquard_line_to_grasp", "read_jacquard", "read_jacquard_grasps",
+           "read_jacquard_view"]
 
 logger = logging.getLogger(__name__)
 
@@ -82,7 +87,7 @@ def read_jacquard_grasps(path: Path, image_shape: tuple[int, int] | None = None)
         except ValueError:
             values = []
         if len(values) != 5 or not all(math.isfinite(v) for v in values):
-            raise ValueError(
+            raise DataError(
                 f"{path}:{line_number}: expected 'x;y;theta_deg;opening;jaw' (5 finite numbers),"
                 f" got {line.strip()!r}"
             )
@@ -129,19 +134,12 @@ def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleFiles]:
         raise FileNotFoundError(f"Jacquard dataset folder not found: {root}")
     records: list[SampleFiles] = []
     left_out = 0
-    n_grasp_files = 0
-    for grasp_path in sorted(root.glob("*/*_grasps.txt")):
-        ids = _view_ids(grasp_path)
-        if ids is None:
-            continue
-        n_grasp_files += 1
-        record = _read_view(grasp_path, *ids, depth)
+    for grasp_path, view, object_id in find_jacquard_views(root):
+        record = read_jacquard_view(grasp_path, view, object_id, depth)
         if record is None:
             left_out += 1
         else:
             records.append(record)
-    if n_grasp_files == 0:
-        raise ValueError(f"no Jacquard grasp files (<root>/<id>/<k>_<id>_grasps.txt) under {root}")
     # Views of one object stay together, numbered views in numeric order ("2_" before "10_").
     records.sort(key=lambda record: (record.object_id, int(record.sample_id.split("_", 1)[0])))
     if left_out:
@@ -150,6 +148,24 @@ def read_jacquard(root: Path, depth: str = "perfect") -> list[SampleFiles]:
     else:
         logger.info("Jacquard %s: %d view(s), %s depth", root, len(records), depth)
     return records
+
+
+def find_jacquard_views(root: Path) -> list[tuple[Path, str, str]]:
+    """``(grasp file, view, object id)`` of every view under ``root``, sorted by grasp file.
+
+    The grasp files are ``root/<id>/<k>_<id>_grasps.txt``; ``root/<id>`` may be a linked folder (a
+    one-level glob follows links). A file whose id is not its folder's is ignored with a warning.
+
+    Raises
+    ------
+    ValueError
+        No such grasp file under ``root``.
+    """
+    views = [(grasp_path, *ids) for grasp_path in sorted(Path(root).glob("*/*_grasps.txt"))
+             if (ids := _view_ids(grasp_path)) is not None]
+    if not views:
+        raise DataError(f"no Jacquard grasp files (<root>/<id>/<k>_<id>_grasps.txt) under {root}")
+    return views
 
 
 def _view_ids(grasp_path: Path) -> tuple[str, str] | None:
@@ -167,13 +183,15 @@ def _view_ids(grasp_path: Path) -> tuple[str, str] | None:
     return view, object_id
 
 
-def _read_view(grasp_path: Path, view: str, object_id: str, depth: str) -> SampleFiles | None:
-    """The record of one view, or None (warned) when its grasp file holds no grasp.
+def read_jacquard_view(grasp_path: Path, view: str, object_id: str, depth: str = "perfect") -> SampleFiles | None:
+    """The record of one view (its grasp file read), or None (warned) when its grasp file holds no grasp.
 
     Raises
     ------
     FileNotFoundError
         The view's RGB or depth image is missing.
+    ValueError
+        Its grasp file is malformed (the message names the file and line).
     """
     stem = grasp_path.parent / f"{view}_{object_id}"
     rgb_path = Path(f"{stem}_RGB.png")

@@ -27,7 +27,8 @@ class SampleFiles:
     rgb_path : Path
         Colour image (PNG).
     depth_path : Path or None
-        Depth image (float32 TIFF, metres), or None when depth comes from a point cloud.
+        Depth image, read by its suffix (:func:`~mtf_grasp_app.data.images.read_depth`): a float TIFF
+        or ``.npy`` of metres, or a 16-bit PNG of millimetres; None when depth comes from a point cloud.
     grasps : np.ndarray
         Positive grasp rectangles, ``(N, 4, 2)`` float32, ``(x, y)`` pixels, ``N >= 1``
         (see :mod:`mtf_grasp_app.grasp.geometry` for the corner order).
