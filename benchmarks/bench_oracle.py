@@ -41,7 +41,7 @@ Usage::
     python benchmarks/bench_oracle.py --sizes --data-dir /tmp/synth-val-s11 --pool-score EV-new/per-image.csv
 
 ``--synthetic-version V`` picks the built-in set's labels (default: the run config's default, 3); the figures
-of docs/pipeline.md before session 22 are version 1's (``--synthetic-version 1``).
+docs/pipeline.md gives for version 1 are rerun with ``--synthetic-version 1``.
 """
 
 from __future__ import annotations

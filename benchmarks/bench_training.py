@@ -166,7 +166,7 @@ def schedule_images(
 
 
 # --------------------------------------------------------------------------------------------------
-# The interleaved comparison of CPU training options (issue 15, item 3): --compare
+# The interleaved comparison of CPU training options: --compare
 # --------------------------------------------------------------------------------------------------
 
 #: What ``--compare`` can measure, each against ``eager`` (1 thread, batch 8, NCHW, tensors in memory).

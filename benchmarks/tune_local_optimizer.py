@@ -12,7 +12,7 @@ sum is 1): when local training saturates -- every robot reaches about the same p
 step count -- the aggregate lands at ``x + S (x* - x)``, overshooting by ``S - 1`` (docs/experiments.md,
 "Why vanilla FedNova collapsed").
 
-Two alternatives that were measured and not adopted (docs/experiments.md, "FedNova's remaining gap"):
+Two alternatives that were measured and not adopted (docs/experiments.md, "Settings measured and not adopted"):
 ``fednova-match`` takes FedNova's direction ``sum_i p_i (x_i - x) / a_i`` with the length of FedAvg's
 step ``||sum_i p_i (x_i - x)||`` (its S is printed; it is not in the library), and
 ``--round-lr-schedule cosine`` trains round ``t`` of ``R`` at ``lr (1 + cos(pi (t - 1) / R)) / 2``
@@ -49,7 +49,7 @@ def fedavg_length_fednova(reference: ArrayRecord, records: list[ArrayRecord], we
 
     Summed here in float64 rather than stretched from ``fednova_aggregate(..., 1.0)``: that model is
     rounded to float32 first, and on these unstable runs the rounding alone moves the final accuracy
-    by up to 19 points (measured in session 7's review), so docs/experiments.md's figures need this sum.
+    by up to 19 points, so docs/experiments.md's figures need this sum.
     """
     total = float(sum(weights))
     proportions = [w / total for w in weights]

@@ -28,7 +28,7 @@
 # Step by step: docs/deployment.md. End to end, checked: docker/e2e.sh.
 
 x-superexec: &superexec
-  image: mtf-grasp-superexec:${MTF_GRASP_VERSION:-0.1.0}
+  image: mtf-grasp-superexec:${MTF_GRASP_VERSION:-0.2.0}
   build:
     context: ..
     dockerfile: docker/superexec.Dockerfile
@@ -50,7 +50,7 @@ x-supernode: &supernode
 
 services:
   superlink:
-    image: mtf-grasp-superlink:${MTF_GRASP_VERSION:-0.1.0}
+    image: mtf-grasp-superlink:${MTF_GRASP_VERSION:-0.2.0}
     build:
       context: ..
       dockerfile: docker/superlink.Dockerfile

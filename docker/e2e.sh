@@ -95,7 +95,7 @@ for port in "${robot_ports[@]}"; do
 done
 export SUPERLINK_PORT="$(free_port)" SUPERLINK_HOST=127.0.0.1 MTF_GRASP_VERSION="$tag"
 # a one-off trial keeps the SuperLink's state in memory: its SQLite file answers "database is
-# locked" on a saturated machine (issue 12), and nothing here outlives the run
+# locked" on a saturated machine, and nothing here outlives the run
 export SUPERLINK_DATABASE=":flwr-in-memory:"
 export CERTS_DIR="$work/certs" KEYS_DIR="$work/keys" SECRETS_DIR="$work/secrets"
 export ROBOT_DATA="$work/robot-data" SERVER_DATA="$work/server-data"

@@ -2,7 +2,7 @@
 # and one per robot that runs its ClientApps next to its SuperNode (docker/compose.yml).
 # Flower's official SuperExec image by default, with torch (CPU build by default) and the project.
 #
-#   docker build -f docker/superexec.Dockerfile -t mtf-grasp-superexec:0.1.0 .
+#   docker build -f docker/superexec.Dockerfile -t mtf-grasp-superexec:0.2.0 .
 #
 # BASE_IMAGE: any image with Python >= 3.11, flwr 1.42.0 on PATH (flower-superexec), a user `app`
 # that owns the Python environment (Flower's images: uid 49999). docker/e2e.sh builds such a
@@ -10,7 +10,7 @@
 #
 # GPU variant (robots with an NVIDIA GPU; see docs/deployment.md):
 #   docker build -f docker/superexec.Dockerfile \
-#       --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128 -t mtf-grasp-superexec:0.1.0-gpu .
+#       --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128 -t mtf-grasp-superexec:0.2.0-gpu .
 ARG BASE_IMAGE=flwr/superexec:1.42.0
 FROM ${BASE_IMAGE}
 

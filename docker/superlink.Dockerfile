@@ -3,7 +3,7 @@
 # With `--isolation process` (docker/compose.yml) the SuperLink never imports the project: the
 # ServerApp runs in the SuperExec image (docker/superexec.Dockerfile), so no torch here.
 #
-#   docker build -f docker/superlink.Dockerfile -t mtf-grasp-superlink:0.1.0 .
+#   docker build -f docker/superlink.Dockerfile -t mtf-grasp-superlink:0.2.0 .
 #
 # BASE_IMAGE: any image with flwr 1.42.0 (flower-superlink on PATH) and a user `app`; see
 # docker/superexec.Dockerfile.

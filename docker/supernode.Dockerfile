@@ -3,7 +3,7 @@
 # starts its own SuperExec and ClientApp processes. docker/compose.yml instead pairs a SuperNode
 # container with a SuperExec container per robot (`--isolation process`).
 #
-#   docker build -f docker/supernode.Dockerfile -t mtf-grasp-supernode:0.1.0 .
+#   docker build -f docker/supernode.Dockerfile -t mtf-grasp-supernode:0.2.0 .
 #
 # BASE_IMAGE: any image with Python >= 3.11, flwr 1.42.0 (flower-supernode on PATH) and a user
 # `app` owning the Python environment; see docker/superexec.Dockerfile.

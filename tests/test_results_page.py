@@ -71,6 +71,7 @@ def record(tmp_path: Path) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_the_committed_results_page_is_what_its_record_gives():
     # Execute: the same command CI and a benchmark author run
     result = subprocess.run([sys.executable, str(SCRIPT), "--check"], capture_output=True, text=True, cwd=REPO,

@@ -1,4 +1,4 @@
-"""Bad run-config input refused before any training, naming the key (issue 12, item 4).
+"""Bad run-config input refused before any training, naming the key.
 
 Caps where memory or time grows with a value, ``run-name`` as one plain folder name,
 ``output-dir`` checked before any robot loads data, NaN/inf refused for every float key, and

@@ -1,5 +1,5 @@
 """Bad data files: category names normalised and checked, undecodable files named, grasps that
-cannot lie on their image left out with a warning (issue 12, item 4)."""
+cannot lie on their image left out with a warning."""
 
 from __future__ import annotations
 

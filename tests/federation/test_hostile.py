@@ -92,6 +92,7 @@ def baselines(tiny_synthetic, tmp_path_factory):
     return baseline
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lie", ["both-huge", "num-examples-inf", "num-examples-negative", "dds-1e9"])
 @pytest.mark.parametrize("strategy", ["mtf-avg", "fednova"])
 def test_query_lie_leaves_the_liar_out_and_changes_nothing_else(tiny_synthetic, tmp_path, baselines, strategy, lie):
@@ -111,7 +112,7 @@ def test_query_lie_leaves_the_liar_out_and_changes_nothing_else(tiny_synthetic, 
 
 
 REPLY_LIES = [  # (strategy, liar, message type, lie)
-    ("mtf-nova", LOW_LIAR, "train", "normaliser-inf"),  # the NaN model.pt
+    ("mtf-nova", LOW_LIAR, "train", "normaliser-inf"),  # would leave a NaN model.pt unscreened
     ("mtf-nova", LOW_LIAR, "train", "normaliser-doubled"),
     ("mtf-nova", LOW_LIAR, "train", "num-examples-inflated"),
     ("mtf-nova", LOW_LIAR, "train", "num-steps-fraction"),
@@ -128,6 +129,7 @@ REPLY_LIES = [  # (strategy, liar, message type, lie)
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy, liar, message_type, lie", REPLY_LIES)
 def test_reply_lie_is_the_liars_recorded_failure_and_nothing_else(tiny_synthetic, tmp_path, baselines, strategy, liar,
                                                                    message_type, lie):
@@ -149,6 +151,7 @@ def test_reply_lie_is_the_liars_recorded_failure_and_nothing_else(tiny_synthetic
     assert_same_model(res["model"], honest["model"])
 
 
+@pytest.mark.slow
 def test_robust_aggregation_is_a_run_config_key(tiny_synthetic, tmp_path):
     # Execute: the relays aggregate their groups by the median too
     res = serve(tiny_synthetic, tmp_path, "median", client_app, **{"robust-aggregation": "median"})
@@ -159,6 +162,7 @@ def test_robust_aggregation_is_a_run_config_key(tiny_synthetic, tmp_path):
     assert any(not torch.equal(res["model"][k], plain["model"][k]) for k in plain["model"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lie", ["num-examples-inf", "num-examples-1e12", "accuracy-nan", "accuracy-inf"])
 def test_evaluation_lie_on_the_robots_is_left_out_of_the_recorded_accuracy(tiny_synthetic, tmp_path, baselines, lie):
     # Prepare: the server holds no test set, the robots evaluate the global model

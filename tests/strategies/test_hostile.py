@@ -75,7 +75,7 @@ def test_query_lie_leaves_the_liar_out_and_the_honest_ranking_as_it_was(kind):
 
 
 def test_the_paper_ranking_lie_would_have_made_the_liar_top_level():
-    # Prepare: the lie of the issue (dds 1e9, 10^12 samples), with no bounds on what is claimed
+    # Prepare: a ranking lie (dds 1e9, 10^12 samples), with no bounds on what is claimed
     lie = nodes(LOW_LIAR, lie="both-huge", **{"lie-on": "query"})
     lax = ReplyLimits(max_num_examples=10**13, num_classes=10**9)
     strategy = MTFGrasp(num_top=2, min_nodes=N - 1, limits=lax)
@@ -100,6 +100,7 @@ TRAIN_CASES = [(message_type, liar, relay, kind) for message_type, liar, relay i
                for kind in hostile_app.lie_kinds(message_type)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("aggregation", ["fedavg", "fednova"])
 @pytest.mark.parametrize("message_type, liar, relay, kind", TRAIN_CASES)
 def test_training_reply_lie_is_that_rounds_failure_and_nothing_else(message_type, liar, relay, kind, aggregation):
@@ -120,7 +121,7 @@ def test_training_reply_lie_is_that_rounds_failure_and_nothing_else(message_type
 
 
 def test_normaliser_inf_under_mtf_nova_names_the_liar_and_keeps_the_model_finite():
-    # Prepare / Execute: the issue's case, a low-level robot's normaliser = inf under MTF-Grasp-Nova
+    # Prepare / Execute: a low-level robot's normaliser = inf under MTF-Grasp-Nova
     strategy, model = run(nodes(LOW_LIAR, lie="normaliser-inf", **{"lie-on": "train"}), "client", "fednova")
 
     # Assert
@@ -287,7 +288,7 @@ def test_exact_limits_refuse_no_honest_robot_and_change_no_number(relay):
 
 
 def test_hostile_case_count():
-    # the figures docs/strategies.md and README's reliability table quote
+    # the figures docs/strategies.md and docs/reliability.md quote
     query_cases = len(hostile_app.QUERY_LIES)
     train_cases = 2 * len(TRAIN_CASES)  # FedAvg and FedNova at both tiers
     evaluation_cases = len(hostile_app.EVALUATION_LIES)

@@ -3,8 +3,8 @@
 * ``"grconvnet"``: the published width, base 32 channels (~1.9 M parameters);
 * ``"grconvnet-lite"``: the same layers at a quarter of the width, base 8 channels (121,676
   parameters), the CPU default: at its default 48 px input it costs what ggcnn-lite costs at 96 px
-  per image and is the most accurate network this CPU trains in ten minutes (docs/pipeline.md,
-  "The default since session 9").
+  per image and is the most accurate network this CPU trains in ten minutes (docs/models.md,
+  "Why grconvnet-lite at 48 px").
 
 Written from the published description (see docs/models.md), not from the reference code.
 """
