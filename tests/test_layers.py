@@ -1,4 +1,4 @@
-"""The import rule of the layout, checked on the source (review §6; README "Layout").
+"""The import rule of the layout, checked on the source (README "Layout").
 
 commands → (server_app, client_app) → federation → data → grasp; settings is read by federation,
 the apps and the commands and itself imports only names from data/, grasp/models and strategies;
@@ -18,20 +18,24 @@ REPO = Path(__file__).resolve().parents[1]
 APP = "mtf_grasp_app"
 
 # layer of a module -> the project layers it may import (itself included)
+# (errors, the user-error types, sits below every layer of the app: it imports nothing)
 ALLOWED = {
-    "grasp": {"grasp"},
-    "data": {"data", "grasp"},
-    "settings": {"settings", "data", "grasp", "strategies"},
-    "federation": {"federation", "settings", "data", "grasp", "strategies"},
-    "apps": {"federation", "settings", "data", "grasp", "strategies"},
-    "commands": {"commands", "apps", "federation", "settings", "data", "grasp", "strategies"},
+    "errors": {"errors"},
+    "grasp": {"grasp", "errors"},
+    "data": {"data", "grasp", "errors"},
+    "settings": {"settings", "data", "grasp", "strategies", "errors"},
+    "federation": {"federation", "settings", "data", "grasp", "strategies", "errors"},
+    "apps": {"federation", "settings", "data", "grasp", "strategies", "errors"},
+    "commands": {"commands", "apps", "federation", "settings", "data", "grasp", "strategies", "errors"},
     "strategies": {"strategies"},
 }
 # third-party packages a layer must not import
-FORBIDDEN_PACKAGES = {"grasp": {"flwr", "ray"}, "data": {"flwr", "ray"}, "settings": {"torch"}, "strategies": {"torch"}}
-# the commands' shared helpers: the only command modules another command may import
-COMMAND_HELPERS = {f"{APP}.commands.flower_processes", f"{APP}.commands.options", f"{APP}.commands.overlays",
-                   f"{APP}.commands.ray_cluster"}
+FORBIDDEN_PACKAGES = {"errors": {"flwr", "ray", "torch"}, "grasp": {"flwr", "ray"}, "data": {"flwr", "ray"},
+                      "settings": {"torch"}, "strategies": {"torch"}}
+# the commands' shared helpers: the only command modules another command may import (evaluate: report --html
+# runs it on each run's model.pt, through its parser and run(); simulate: experiments runs it once per cell)
+COMMAND_HELPERS = {f"{APP}.commands.{name}" for name in ("processes", "flwr_cli", "run_folders", "options",
+                                                          "overlays", "ray_cluster", "evaluate", "simulate")}
 
 
 def layer_of(module: str) -> str | None:
@@ -129,6 +133,7 @@ def test_every_import_follows_the_layer_order():
         ("strategies.probe", "from strategies import MTFGrasp", "not their own __init__"),
         ("strategies.probe", "from mtf_grasp_app.settings import RunSettings", "strategies may not import settings"),
         (f"{APP}.settings", "import torch", "settings must not import torch"),
+        (f"{APP}.errors", "from mtf_grasp_app.settings import RunSettings", "errors may not import settings"),
     ],
 )
 def test_the_checker_reports_each_kind_of_violation(module: str, text: str, reason: str):

@@ -113,6 +113,9 @@ def test_num_top_not_below_the_robots_stops_before_training(tiny_synthetic, tmp_
     assert results(config)["status"] == "failed"
 
 
+CORNELL_FILES = "(pcdXXXXr.png, pcdXXXXd.tiff or pcdXXXX.txt, pcdXXXXcpos.txt)"
+
+
 def test_empty_dataset_folder_stops_before_any_message(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -121,7 +124,8 @@ def test_empty_dataset_folder_stops_before_any_message(tmp_path):
     with pytest.raises(ConfigError) as caught:
         serve(config, grid)
     assert caught.value.key == "data-dir"
-    assert str(caught.value) == f"run config 'data-dir': no Cornell images (pcdXXXXr.png) found under {empty}"
+    assert str(caught.value) == (f"run config 'data-dir': no Cornell images (pcdXXXXr.png) found under {empty}: "
+                                 f"give data-dir a folder in Cornell's layout {CORNELL_FILES}")
     assert grid.delivered == []
     res = results(config)
     assert res["status"] == "failed" and f"found under {empty}" in res["final"]["error"]
@@ -151,8 +155,8 @@ def test_robot_with_an_empty_own_folder_stops_the_run_naming_it(tiny_synthetic, 
     with pytest.raises(NotEnoughUpdates) as caught:
         serve(config, grid)
     assert str(caught.value) == (
-        f"only 3 of 4 robots answered the query, min-robots=4: ValueError: no Cornell images "
-        f"(pcdXXXXr.png) found under {empty} (node 133)")
+        f"only 3 of 4 robots answered the query, min-robots=4: DataError: no Cornell images "
+        f"(pcdXXXXr.png) found under {empty}: give data-dir a folder in Cornell's layout {CORNELL_FILES} (node 133)")
     assert message_types(grid) == {"query"}
 
 
@@ -216,3 +220,45 @@ def test_the_fednova_bound_reaches_the_strategies_as_none_for_zero():
     assert load_settings({}).max_extrapolation == 1.0
     assert load_settings({"fednova-max-extrapolation": 0.0}).max_extrapolation is None
     assert load_settings({"fednova-max-extrapolation": 2}).max_extrapolation == 2.0
+
+
+# ---------------------------------------------------------------------------- what importing loads
+def _modules_loaded_by(module: str) -> set[str]:
+    """The modules ``import module`` loads in a fresh interpreter."""
+    import subprocess
+    import sys
+
+    code = f"import sys, {module}; print(' '.join(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    return set(out.stdout.split())
+
+
+def test_importing_the_settings_loads_no_reader_generator_cv2_or_torch():
+    loaded = _modules_loaded_by("mtf_grasp_app.settings")
+    assert not {m for m in loaded if m.split(".")[0] in ("cv2", "torch")}
+    # of the data layer only its leaf of names and specs
+    assert {m for m in loaded if m.startswith("mtf_grasp_app.data")} == {"mtf_grasp_app.data",
+                                                                          "mtf_grasp_app.data.specs"}
+    assert {m for m in loaded if m.startswith("mtf_grasp_app.grasp.")} <= {
+        "mtf_grasp_app.grasp.devices", "mtf_grasp_app.grasp.models", "mtf_grasp_app.grasp.optim"}
+
+
+def test_the_fault_drills_read_config_error_without_the_data_layer_or_the_settings():
+    loaded = _modules_loaded_by("mtf_grasp_app.federation.faults")
+    assert {m for m in loaded if m.startswith("mtf_grasp_app.")} == {
+        "mtf_grasp_app.errors", "mtf_grasp_app.federation", "mtf_grasp_app.federation.faults"}
+
+
+def test_the_settings_leaf_of_the_data_layer_agrees_with_the_modules_that_use_it():
+    from mtf_grasp_app.data import loading, partitioning, specs, splits
+    from mtf_grasp_app.data.categories import PAPER_CLASS_COUNTS
+    from mtf_grasp_app.data.synthetic import DEFAULT_IMAGES
+    from mtf_grasp_app.errors import UserError
+
+    assert specs.DEFAULT_IMAGES == DEFAULT_IMAGES == sum(PAPER_CLASS_COUNTS)
+    # the old import paths still name the same objects
+    assert (loading.DataSpec, loading.DATASETS) == (specs.DataSpec, specs.DATASETS)
+    assert (partitioning.PartitionSpec, partitioning.PARTITIONINGS, splits.SPLITS) == (
+        specs.PartitionSpec, specs.PARTITIONINGS, specs.SPLITS)
+    assert issubclass(ConfigError, UserError) and issubclass(ConfigError, ValueError)  # settings' ConfigError

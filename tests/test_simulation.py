@@ -8,7 +8,7 @@ import os
 import pytest
 
 from mtf_grasp_app.commands.deploy_local import processes_of
-from mtf_grasp_app.commands.flower_processes import simulate
+from mtf_grasp_app.commands.simulate import simulate
 
 pytestmark = pytest.mark.slow
 

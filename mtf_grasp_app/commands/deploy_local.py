@@ -20,7 +20,7 @@ Options mirror what a real fleet needs:
 
 * ``database``: the SuperLink's state. Loopback trials keep it in memory (``:flwr-in-memory:``,
   Flower's own default): with a SQLite file, a SuperLink starved of CPU (load about 8 on 2
-  cores, issue 12) answered ``database is locked`` once Flower's 5 s SQLite busy timeout ran
+  cores) answered ``database is locked`` once Flower's 5 s SQLite busy timeout ran
   out, and its SuperExec died; in memory there is no file lock to wait for. A file
   (``--superlink-database PATH``) keeps the state across SuperLink restarts, which a trial does
   not need. Should an essential process still die, :func:`flwr_run` reports it at once.
@@ -46,21 +46,11 @@ from pathlib import Path
 
 from flwr.common import log
 
-from mtf_grasp_app.commands.flower_processes import (
-    APP_DIR,
-    CONNECTION,
-    FlowerProcesses,
-    fix_run_folder,
-    flower_env,
-    flwr_run,
-    free_port,
-    processes_of,
-    recording_the_end,
-    run_and_report,
-    stop_on_signals,
-    write_connection,
-)
+from mtf_grasp_app.commands.flwr_cli import APP_DIR, CONNECTION, flower_env, flwr_run, write_connection
 from mtf_grasp_app.commands.options import add_run_config_option, read_run_config_args
+from mtf_grasp_app.commands.processes import FlowerProcesses, free_port, processes_of, stop_on_signals
+from mtf_grasp_app.commands.run_folders import fix_run_folder, recording_the_end, run_and_report
+from mtf_grasp_app.errors import ArgumentError
 
 __all__ = ["CERTS_SCRIPT", "ISOLATIONS", "TlsFiles", "NodeKey", "make_certificates", "make_node_keys",
            "robot_node_configs", "LocalDeployment", "processes_of", "deploy_local", "configure_parser", "run",
@@ -346,7 +336,7 @@ def deploy_local(run_config: Mapping[str, object], node_configs: Sequence[Mappin
     ``interrupted`` (:class:`Interrupted` is raised); a run that fails without a word from its
     ServerApp is marked ``failed``.
     """
-    run_config, run_dir = fix_run_folder(run_config)
+    run_config, run_dir = fix_run_folder(run_config, len(node_configs))
     work_dir = Path(work_dir or tempfile.mkdtemp(prefix="mtf-grasp-deploy-"))
     with stop_on_signals(), recording_the_end(run_dir) as outcome:
         with LocalDeployment(work_dir, node_configs, tls, node_auth, isolation, superexec_poll_interval,
@@ -380,6 +370,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Deploy, run, stop; exit status 1 unless the run finished completed."""
     num_robots = len(args.robot_data_dir) if args.robot_data_dir else args.num_robots
+    if num_robots < 1:
+        raise ArgumentError(f"--num-robots must be >= 1, got {num_robots}")
     configs = robot_node_configs(num_robots, args.robot_data_dir)
 
     def start() -> tuple[str, Path]:
@@ -389,4 +381,4 @@ def run(args: argparse.Namespace) -> int:
                             isolation=args.isolation, superexec_poll_interval=args.superexec_poll_interval,
                             database=args.superlink_database)
 
-    return run_and_report("deploy-local", start)
+    return run_and_report(start)

@@ -52,9 +52,12 @@ from typing import Any
 
 from flwr.common import log
 
-from mtf_grasp_app.commands import flower_processes, ray_cluster
+from mtf_grasp_app.commands import ray_cluster
+from mtf_grasp_app.commands import simulate as simulate_command
 from mtf_grasp_app.commands.options import read_run_config_args
+from mtf_grasp_app.commands.processes import Interrupted, stop_on_signals
 from mtf_grasp_app.data.loading import load_data
+from mtf_grasp_app.errors import ArgumentError, ConfigError, UserError
 from mtf_grasp_app.settings import RunSettings, load_settings
 
 __all__ = ["GRIDS", "DEFAULT_PROFILE", "PAPER_NUM_TOP", "PAPER_LAMBDAS", "Cell", "grid_cells", "cell_state",
@@ -128,7 +131,7 @@ def grid_cells(grid: str, seeds: int | Sequence[int]) -> list[Cell]:
         raise ValueError(f"unknown grid {grid!r}; expected one of {', '.join(GRIDS)}")
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     if not seed_list:
-        raise ValueError("at least one seed is needed (--seeds K with K >= 1)")
+        raise ArgumentError("at least one seed is needed (--seeds K with K >= 1)")
     cells: list[Cell] = []
     for seed in seed_list:
         if grid == "quantity":
@@ -152,14 +155,14 @@ def select_cells(cells: Sequence[Cell], patterns: Sequence[str]) -> list[Cell]:
 
     Raises
     ------
-    ValueError
+    ArgumentError
         No cell matches.
     """
     if not patterns:
         return list(cells)
     chosen = [c for c in cells if any(fnmatch.fnmatchcase(c.name, p) for p in patterns)]
     if not chosen:
-        raise ValueError(f"--cells {list(patterns)} match none of the grid's cells, e.g. {cells[0].name}")
+        raise ArgumentError(f"--cells {list(patterns)} match none of the grid's cells, e.g. {cells[0].name}")
     return chosen
 
 
@@ -173,7 +176,7 @@ def load_profile(profile: str | Path | None) -> dict[str, object]:
     try:
         return dict(tomllib.loads(path.read_text()))
     except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"--profile {path}: not valid TOML ({err})") from err
+        raise ArgumentError(f"--profile {path}: not valid TOML ({err})") from err
 
 
 def cell_state(out: Path, cell: Cell) -> str:
@@ -191,6 +194,37 @@ def cell_state(out: Path, cell: Cell) -> str:
 
 
 SimulateFn = Callable[..., tuple[str, Path]]
+
+
+def cell_run_config(cell: Cell, out: Path, profile: Mapping[str, object] | None = None,
+                    extra: Mapping[str, object] | None = None, num_robots: int = 7) -> dict[str, object]:
+    """The run config of ``cell``: the profile, then ``extra``, then the cell's own keys and its folder."""
+    return {**dict(profile or {}), **dict(extra or {}), **cell.overrides,
+            "output-dir": str(out), "run-name": cell.name, "min-robots": num_robots}
+
+
+def check_cells(cells: Sequence[Cell], out: Path, profile: Mapping[str, object] | None = None,
+                extra: Mapping[str, object] | None = None, num_robots: int = 7) -> None:
+    """Refuse the grid before its first cell starts if a cell's run config would be refused in Flower.
+
+    Each unfinished cell's run config is checked as ``simulate`` checks it before Flower starts (its
+    values, the files the server reads, ``num-top`` against ``num_robots``), so a typo in
+    ``--run-config`` or a missing ``data-dir`` stops the grid in a second instead of failing every
+    cell. Whether a strategy may train with the optimiser is left to each cell: a grid may hold
+    cells that the profile's optimiser cannot run, and the others still run.
+
+    Raises
+    ------
+    UserError
+        Naming the first refused cell and the key.
+    """
+    for cell in cells:
+        if cell_state(out, cell) == "completed":
+            continue
+        try:
+            load_settings(cell_run_config(cell, out, profile, extra, num_robots)).check_num_robots(num_robots)
+        except ConfigError as error:
+            raise UserError(f"cell {cell.name}: {error}") from error
 
 
 def prepare_data(run_config: Mapping[str, object]) -> None:
@@ -230,7 +264,7 @@ def run_grid(cells: Sequence[Cell], out: Path, profile: Mapping[str, object] | N
         Simulated SuperNodes and CPUs per ClientApp actor (times ``parallel``: :func:`robot_cpus`).
     simulate_fn : callable, optional
         ``simulate(run_config, num_robots=, cpus_per_robot=, work_dir=, ray_address=, **options) ->
-        (status, work_dir)``; default :func:`mtf_grasp_app.commands.flower_processes.simulate`
+        (status, work_dir)``; default :func:`mtf_grasp_app.commands.simulate.simulate`
         (tests inject a fake one). With ``parallel`` > 1 it also gets ``echo=False`` and
         ``stop_requested``.
     dry_run : bool
@@ -238,7 +272,7 @@ def run_grid(cells: Sequence[Cell], out: Path, profile: Mapping[str, object] | N
     parallel : int
         Cells run at once, each in a thread of its own (1: one after the other). A signal stops
         every running cell (each marked ``interrupted``, rerun next time) and is raised again as
-        :class:`~mtf_grasp_app.commands.flower_processes.Interrupted` once all have stopped.
+        :class:`~mtf_grasp_app.commands.processes.Interrupted` once all have stopped.
     ray_address : str, optional
         The Ray cluster every cell runs on (None: each cell starts Flower's own local Ray).
 
@@ -251,7 +285,7 @@ def run_grid(cells: Sequence[Cell], out: Path, profile: Mapping[str, object] | N
     if parallel < 1:
         raise ValueError(f"--parallel must be >= 1, got {parallel}")
     if simulate_fn is None:
-        simulate_fn = flower_processes.simulate
+        simulate_fn = simulate_command.simulate
     out = Path(out).expanduser().resolve()
     if not dry_run and any(cell_state(out, c) != "completed" for c in cells):
         prepare_data({**dict(profile or {}), **dict(extra or {})})
@@ -259,8 +293,7 @@ def run_grid(cells: Sequence[Cell], out: Path, profile: Mapping[str, object] | N
                                "ray_address": ray_address}
 
     def run_config_of(cell: Cell) -> dict[str, object]:
-        return {**dict(profile or {}), **dict(extra or {}), **cell.overrides,
-                "output-dir": str(out), "run-name": cell.name, "min-robots": num_robots}
+        return cell_run_config(cell, out, profile, extra, num_robots)
 
     rows: list[dict[str, Any]] = []
     waiting: list[tuple[str, Cell, str, dict[str, Any]]] = []
@@ -336,12 +369,12 @@ def _run_cells_at_once(jobs: Sequence[Any], parallel: int,
             run_one(job, stop_requested)
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="cell") as pool, \
-            flower_processes.stop_on_signals():
+            stop_on_signals():
         futures = [pool.submit(guarded, job) for job in jobs]
         try:
             while concurrent.futures.wait(futures, timeout=1.0).not_done:
                 pass
-        except flower_processes.Interrupted as interrupted:
+        except Interrupted as interrupted:
             stopped.append(interrupted.signum)
             for future in futures:
                 future.cancel()
@@ -384,7 +417,11 @@ def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     extra = read_run_config_args(args.run_config)
     out = Path(args.out).expanduser().resolve()
+    for flag, value in (("--num-robots", args.num_robots), ("--cpus-per-robot", args.cpus_per_robot)):
+        if value < 1:
+            raise ArgumentError(f"{flag} must be >= 1, got {value}")
     if not args.dry_run:
+        check_cells(cells, out, profile, extra, args.num_robots)
         out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # the robots' actors share the cores
     address = _cluster_for(args.parallel, args.ray_address, args.cpus_per_robot, args.dry_run)
@@ -392,7 +429,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         rows = run_grid(cells, out, profile, extra, args.num_robots, args.cpus_per_robot, dry_run=args.dry_run,
                         parallel=args.parallel, ray_address=address)
-    except flower_processes.Interrupted as interrupted:
+    except Interrupted as interrupted:
         print(f"experiments {interrupted}: the running cells are stopped and rerun next time")
         return 128 + interrupted.signum
     for row in rows:
@@ -417,31 +454,29 @@ def _cluster_for(parallel: int, ray_address: str | None, cpus_per_robot: int, dr
 
     Raises
     ------
-    SystemExit
-        ``--parallel`` above 1 without a cluster, a cluster that does not answer, or one on which
-        no robot of K cells at once fits.
+    ArgumentError
+        ``--parallel`` below 1, or above 1 without a cluster.
+    ray_cluster.RayClusterError
+        A cluster that does not answer, or one on which no robot of K cells at once fits.
     """
     if parallel < 1:
-        raise SystemExit(f"--parallel must be >= 1, got {parallel}")
-    try:
-        address = ray_cluster.cluster_address(ray_address)
-        if address is None:
-            if parallel > 1:
-                raise SystemExit("--parallel needs a Ray cluster (--ray-address HOST:PORT or RAY_ADDRESS): Flower's "
-                                 "own local Ray gives every simulation all of this machine's cores; on one machine "
-                                 "`ray start --head --num-cpus N` makes a one-node cluster (docs/ray-cluster.md)")
-            return None
-        if dry_run:
-            return address
-        cluster = ray_cluster.probe(address)
-        per_robot = robot_cpus(cpus_per_robot, parallel)
-        cluster.check_fits(per_robot, remedy=f"each robot reserves --parallel {parallel} x --cpus-per-robot "
-                                             f"{cpus_per_robot} CPU(s): lower --parallel or add bigger nodes")
-        log(logging.INFO, "%s", cluster.describe(per_robot))
+        raise ArgumentError(f"--parallel must be >= 1, got {parallel}")
+    address = ray_cluster.cluster_address(ray_address)
+    if address is None:
         if parallel > 1:
-            log(logging.INFO, "Up to %d cells at once; each robot reserves %d CPU(s) = --parallel %d x "
-                "--cpus-per-robot %d, as Flower sizes every simulation's actor pool to the whole cluster",
-                parallel, per_robot, parallel, cpus_per_robot)
+            raise ArgumentError("--parallel needs a Ray cluster (--ray-address HOST:PORT or RAY_ADDRESS): Flower's "
+                                "own local Ray gives every simulation all of this machine's cores; on one machine "
+                                "`ray start --head --num-cpus N` makes a one-node cluster (docs/ray-cluster.md)")
+        return None
+    if dry_run:
         return address
-    except ray_cluster.RayClusterError as error:
-        raise SystemExit(f"mtf-grasp experiments: {error}") from None
+    cluster = ray_cluster.probe(address)
+    per_robot = robot_cpus(cpus_per_robot, parallel)
+    cluster.check_fits(per_robot, remedy=f"each robot reserves --parallel {parallel} x --cpus-per-robot "
+                                         f"{cpus_per_robot} CPU(s): lower --parallel or add bigger nodes")
+    log(logging.INFO, "%s", cluster.describe(per_robot))
+    if parallel > 1:
+        log(logging.INFO, "Up to %d cells at once; each robot reserves %d CPU(s) = --parallel %d x "
+            "--cpus-per-robot %d, as Flower sizes every simulation's actor pool to the whole cluster",
+            parallel, per_robot, parallel, cpus_per_robot)
+    return address

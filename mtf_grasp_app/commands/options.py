@@ -14,7 +14,8 @@ from collections.abc import Sequence
 from dataclasses import fields
 from pathlib import Path
 
-from mtf_grasp_app.settings import CHOICES, ConfigError, RunSettings, load_settings
+from mtf_grasp_app.errors import ArgumentError
+from mtf_grasp_app.settings import CHOICES, ConfigError, RunSettings, check_data_paths, load_settings
 
 __all__ = ["add_run_config_option", "add_setting_options", "read_run_config_args", "settings_from_args"]
 
@@ -68,9 +69,9 @@ def _read_toml_file(path: Path) -> dict[str, object]:
     try:
         return dict(tomllib.loads(path.read_bytes().decode("utf-8")))
     except UnicodeDecodeError as error:
-        raise ValueError(f"--run-config {path}: not UTF-8 text (byte offset {error.start})") from None
+        raise ArgumentError(f"--run-config {path}: not UTF-8 text (byte offset {error.start})") from None
     except tomllib.TOMLDecodeError as error:
-        raise ValueError(f"--run-config {path}: not valid TOML ({error}); strings need double quotes") from None
+        raise ArgumentError(f"--run-config {path}: not valid TOML ({error}); strings need double quotes") from None
 
 
 def read_run_config_args(items: Sequence[str]) -> dict[str, object]:
@@ -83,7 +84,7 @@ def read_run_config_args(items: Sequence[str]) -> dict[str, object]:
     ------
     ConfigError
         A value that is not TOML, naming the key (an unquoted string gets the quoted form).
-    ValueError
+    ArgumentError
         An argument that is neither a file nor KEY=VALUE pairs, or a file that is not TOML.
     FileNotFoundError
         A ``.toml`` argument that names no file.
@@ -101,16 +102,23 @@ def read_run_config_args(items: Sequence[str]) -> dict[str, object]:
             values[key.strip()] = _toml_value(key.strip(), text.strip(), item)
         leftover = _PAIR.sub("", item).strip()
         if not pairs or leftover:
-            raise ValueError(f"--run-config {item!r}: expected a TOML file or KEY=VALUE pairs"
-                             + (f" (cannot read {leftover!r})" if pairs else ""))
+            raise ArgumentError(f"--run-config {item!r}: expected a TOML file or KEY=VALUE pairs"
+                                + (f" (cannot read {leftover!r})" if pairs else ""))
     return values
 
 
 def settings_from_args(args: argparse.Namespace, keys: Sequence[str] = (), check_paths: bool = False) -> RunSettings:
-    """``--run-config`` overrides, then the given ``--KEY`` flags, validated as one run config."""
+    """``--run-config`` overrides, then the given ``--KEY`` flags, validated as one run config.
+
+    The dataset's ``data-dir`` and ``categories`` are checked too (the commands that build their
+    settings here read the dataset), so a missing one stops before anything is loaded; with
+    ``check_paths`` every path the server reads is (:func:`~mtf_grasp_app.settings.load_settings`).
+    """
     values = read_run_config_args(getattr(args, "run_config", []))
     for key in keys:
         value = getattr(args, key.replace("-", "_"))
         if value is not None:
             values[key] = value
-    return load_settings(values, check_paths=check_paths)
+    settings = load_settings(values, check_paths=check_paths)
+    check_data_paths(settings)
+    return settings

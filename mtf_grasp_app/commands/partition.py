@@ -33,6 +33,7 @@ from mtf_grasp_app.data.categories import read_categories_csv, write_categories_
 from mtf_grasp_app.data.cornell import read_cornell
 from mtf_grasp_app.data.loading import load_data
 from mtf_grasp_app.data.partitioning import format_partition_table, shares
+from mtf_grasp_app.errors import ArgumentError
 from mtf_grasp_app.settings import RunSettings
 from strategies.ranking import RobotReport, data_distribution_score, rank_robots
 
@@ -179,8 +180,8 @@ def write_robot_folders(view: PartitionView, out: Path, copy: bool = False,
         raise FileExistsError(f"--out {out} exists and is not empty")
     files = _sample_files(view.source)
     if not files:
-        raise ValueError(f"{view.source}: no Cornell-layout images (pcdXXXXr.png); --out writes Cornell "
-                         "layout only (synthetic and Cornell datasets)")
+        raise ArgumentError(f"{view.source}: no Cornell-layout images (pcdXXXXr.png); --out writes Cornell "
+                            "layout only (synthetic and Cornell datasets)")
     z_lines = _z_lines(view.source)
     folders = []
     for r, part in enumerate(view.parts):
@@ -223,6 +224,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Print the table and ranking; optionally write the folders."""
     settings = settings_from_args(args, _SETTING_FLAGS)
+    if args.num_robots < 1:
+        raise ArgumentError(f"--num-robots must be >= 1, got {args.num_robots}")
+    settings.check_num_robots(args.num_robots)  # before the dataset is read
     view = compute_partition(settings, args.num_robots)
     skew = {"quantity": f"beta={settings.beta:g}, j={settings.num_top}", "class": f"alpha={settings.alpha:g}",
             "iid": "iid"}

@@ -27,6 +27,8 @@ import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from mtf_grasp_app.errors import UserError
+
 __all__ = ["RAY_ADDRESS_ENV", "RayCluster", "RayClusterError", "RayNode", "cluster_address", "probe"]
 
 #: Ray's own variable naming the cluster that ``ray.init()`` joins.
@@ -37,7 +39,7 @@ CONNECT_TIMEOUT = 5.0
 PROBE_TIMEOUT = 90.0
 
 
-class RayClusterError(RuntimeError):
+class RayClusterError(UserError, RuntimeError):
     """The Ray cluster cannot be used: a bad address, nobody answering, or too small for one robot."""
 
 

@@ -18,6 +18,7 @@ from mtf_grasp_app.data.synthetic import (
     scaled_class_counts,
     synthetic_cache_folder,
 )
+from mtf_grasp_app.errors import ArgumentError
 
 __all__ = ["configure_parser", "run"]
 
@@ -39,7 +40,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         default=DEFAULT_GENERATOR_VERSION,
                         help=f"label version (default {DEFAULT_GENERATOR_VERSION}); 2: the same images with "
                              "every round rim labelled all around; 3: with every look-alike grasp labelled "
-                             "(docs/pipeline.md); with seed 0 it is the built-in set of run config "
+                             "(docs/data.md); with seed 0 it is the built-in set of run config "
                              "'synthetic-version'")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -47,16 +48,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Write the synthetic dataset and print what was written (size, time, images per class)."""
     started = time.monotonic()
+    if args.scale is not None and args.out is None:
+        raise ArgumentError("--scale needs --out (the cache holds sizes given by --num-images)")
     try:
         if args.scale is not None:
-            if args.out is None:
-                raise ValueError("--scale needs --out (the cache holds sizes given by --num-images)")
             counts = scaled_class_counts(args.scale)
         else:
             counts = class_counts_for_images(DEFAULT_IMAGES if args.num_images is None else args.num_images)
     except ValueError as err:
-        print(f"mtf-grasp synth: {err}")
-        return 2
+        raise ArgumentError(f"{'--scale' if args.scale is not None else '--num-images'}: {err}") from None
     what = "wrote {n} images to {out}"
     if args.out is not None:
         out = generate_synthetic(args.out, seed=args.seed, class_counts=counts, progress=not args.quiet,

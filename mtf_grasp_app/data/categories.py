@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mtf_grasp_app.data.samples import SampleFiles
+from mtf_grasp_app.errors import DataError
 
 __all__ = [
     "KEYWORD_CLASSES",
@@ -217,15 +218,15 @@ def read_cornell_z_txt(path: Path) -> dict[str, ZTxtEntry]:
         if not fields:
             continue
         if len(fields) < 4:
-            raise ValueError(
+            raise DataError(
                 f"{path}:{line_number}: expected '<image id> <object id> <description>"
                 f" <background id>', got {line.strip()!r}"
             )
         image_token = fields[0].lower().removeprefix("pcd")
         if not image_token.isdigit():
-            raise ValueError(f"{path}:{line_number}: image id {fields[0]!r} is not a number")
+            raise DataError(f"{path}:{line_number}: image id {fields[0]!r} is not a number")
         if not fields[1].isdigit():
-            raise ValueError(
+            raise DataError(
                 f"{path}:{line_number}: object id {fields[1]!r} is not a non-negative integer"
             )
         entry = ZTxtEntry(
@@ -240,7 +241,7 @@ def read_cornell_z_txt(path: Path) -> dict[str, ZTxtEntry]:
             entries[entry.sample_id] = entry
             continue
         if previous.object_id != entry.object_id:
-            raise ValueError(
+            raise DataError(
                 f"{path}:{line_number}: image {entry.sample_id} has object id {entry.object_id},"
                 f" but line {previous.line_number} gives {previous.object_id}"
             )
@@ -283,7 +284,7 @@ def _decode_text(path: Path, what: str) -> str:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as error:
         line = raw[: error.start].count(b"\n") + 1
-        raise ValueError(
+        raise DataError(
             f"{path}:{line}: {what} is not UTF-8 text (byte 0x{raw[error.start]:02x} at offset {error.start});"
             " save it as UTF-8"
         ) from None
@@ -338,7 +339,7 @@ def read_categories_csv(path: Path, allowed_classes: Iterable[str] | None = None
             close = difflib.get_close_matches(category, sorted(allowed), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             origin = "" if scheme == "allowed" else f" (the file uses the {scheme} classes)"
-            raise ValueError(
+            raise DataError(
                 f"{path}:{line_number}: unknown category {category!r}; expected one of"
                 f" {', '.join(sorted(allowed))}{origin}{hint}"
             )
@@ -360,25 +361,25 @@ def _category_rows(path: Path) -> list[tuple[int, str, str]]:
             continue
         if not header_seen:
             if [f.lower() for f in fields] != ["sample_id", "category"]:
-                raise ValueError(
+                raise DataError(
                     f"{path}:{line_number}: header must be 'sample_id,category', got {','.join(row)!r}"
                 )
             header_seen = True
             continue
         if len(fields) != 2:
-            raise ValueError(f"{path}:{line_number}: expected 2 fields 'sample_id,category', got {len(fields)}")
+            raise DataError(f"{path}:{line_number}: expected 2 fields 'sample_id,category', got {len(fields)}")
         sample_id, category = fields
         if not sample_id or not category:
             empty = "sample_id" if not sample_id else "category"
-            raise ValueError(f"{path}:{line_number}: empty {empty}")
+            raise DataError(f"{path}:{line_number}: empty {empty}")
         if sample_id in first_line:
-            raise ValueError(
+            raise DataError(
                 f"{path}:{line_number}: duplicate sample_id {sample_id!r} (first on line {first_line[sample_id]})"
             )
         first_line[sample_id] = line_number
         rows.append((line_number, sample_id, normalise_category(category)))
     if not header_seen:
-        raise ValueError(f"{path}: empty file, expected a 'sample_id,category' header")
+        raise DataError(f"{path}: empty file, expected a 'sample_id,category' header")
     return rows
 
 
@@ -417,7 +418,7 @@ def assign_categories(
     if missing:
         shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
         where = f" in {source}" if source is not None else " in the category mapping"
-        raise ValueError(
+        raise DataError(
             f"{len(missing)} of {len(records)} sample(s) have no category{where}: {shown}"
         )
     return [mapping[record.sample_id] for record in records]

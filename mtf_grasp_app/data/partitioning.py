@@ -27,34 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from mtf_grasp_app.data.loading import DataSplits
+from mtf_grasp_app.data.specs import PARTITIONINGS, PartitionSpec
 
 __all__ = ["PARTITIONINGS", "PartitionSpec", "RobotShare", "partition", "shares", "class_counts",
            "format_partition_table"]
-
-PARTITIONINGS = ("iid", "quantity", "class")
-
-
-@dataclass(frozen=True)
-class PartitionSpec:
-    """How the training set is split over the robots (run-config keys of the same names).
-
-    Attributes
-    ----------
-    method : {"iid", "quantity", "class"}
-        Run-config ``partitioning``.
-    beta, alpha : float
-        Quantity skew and class non-IID parameters (see :func:`partition`).
-    num_top : int
-        ``j``: the robots a quantity skew favours.
-    seed : int
-        Shuffle seed within each class.
-    """
-
-    method: str
-    beta: float
-    alpha: float
-    num_top: int
-    seed: int
 
 
 @dataclass(frozen=True)

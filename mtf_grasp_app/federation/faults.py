@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from flwr.common import log
 
-from mtf_grasp_app.settings import ConfigError
+from mtf_grasp_app.errors import ConfigError
 
 __all__ = ["Fault", "parse_faults", "fault_for"]
 

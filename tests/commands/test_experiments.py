@@ -22,7 +22,7 @@ from mtf_grasp_app.commands.experiments import (
     run_grid,
     select_cells,
 )
-from mtf_grasp_app.commands.flower_processes import Interrupted
+from mtf_grasp_app.commands.processes import Interrupted
 from mtf_grasp_app.settings import load_settings
 
 
@@ -115,7 +115,7 @@ def prepared(monkeypatch, request):
 
 
 class FakeSimulate:
-    """Stands in for flower_processes.simulate: writes results.json as the ServerApp would."""
+    """Stands in for mtf_grasp_app.commands.simulate.simulate: writes results.json as the ServerApp would."""
 
     def __init__(self, fail_on: set[str] | None = None) -> None:
         self.calls: list[dict] = []
@@ -283,21 +283,22 @@ def test_a_signal_stops_every_running_cell_and_starts_no_other(tmp_path):
     assert [cell_state(tmp_path, c) for c in cells[:2]] == ["interrupted"] * 2  # rerun from scratch next time
 
 
-def test_parallel_needs_a_cluster(tmp_path, monkeypatch):
+def test_parallel_needs_a_cluster(tmp_path, monkeypatch, capsys):
     from mtf_grasp_app.commands import main
 
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
-    with pytest.raises(SystemExit, match="--parallel needs a Ray cluster"):
-        main(["experiments", "--grid", "robots", "--out", str(tmp_path), "--parallel", "2"])
-    with pytest.raises(SystemExit, match="--parallel must be >= 1"):
-        main(["experiments", "--grid", "robots", "--out", str(tmp_path), "--parallel", "0"])
+    assert main(["experiments", "--grid", "robots", "--out", str(tmp_path), "--parallel", "2"]) == 2
+    assert "mtf-grasp experiments: --parallel needs a Ray cluster" in capsys.readouterr().err
+    assert main(["experiments", "--grid", "robots", "--out", str(tmp_path), "--parallel", "0"]) == 2
+    assert "mtf-grasp experiments: --parallel must be >= 1" in capsys.readouterr().err
 
 
-def test_cli_uses_flower_processes_simulate(tmp_path, monkeypatch, capsys):
-    from mtf_grasp_app.commands import flower_processes, main
+def test_cli_uses_the_simulate_commands_run(tmp_path, monkeypatch, capsys):
+    from mtf_grasp_app.commands import main
+    from mtf_grasp_app.commands import simulate as simulate_module
 
     fake = FakeSimulate()
-    monkeypatch.setattr(flower_processes, "simulate", fake)
+    monkeypatch.setattr(simulate_module, "simulate", fake)
     code = main(["experiments", "--grid", "robots", "--seeds", "1", "--out", str(tmp_path), "--profile", "none",
                  "--run-config", "image-size=32"])
     assert code == 0

@@ -1,4 +1,4 @@
-"""The commands' hold on Flower's processes: signals, bounded waits, dead runs (issue 12, item 5).
+"""The commands' hold on Flower's processes: signals, bounded waits, dead runs.
 
 Fast checks with stand-ins: a fake ``flwr`` on ``PATH``, ``sleep`` processes carrying a
 ``FLWR_HOME``. The real SIGTERM/SIGINT runs and the dead SuperExec are in ``test_signals.py`` (slow).
@@ -15,17 +15,11 @@ import time
 
 import pytest
 
-from mtf_grasp_app.commands import flower_processes
-from mtf_grasp_app.commands.flower_processes import (
-    FlowerProcesses,
-    FlowerRunError,
-    Interrupted,
-    fix_run_folder,
-    flwr_run,
-    processes_of,
-    run_status,
-    stop_on_signals,
-)
+from mtf_grasp_app.commands import processes as processes_module
+from mtf_grasp_app.commands import simulate as simulate_module
+from mtf_grasp_app.commands.flwr_cli import FlowerRunError, flwr_run, run_status
+from mtf_grasp_app.commands.processes import FlowerProcesses, Interrupted, processes_of, stop_on_signals
+from mtf_grasp_app.commands.run_folders import fix_run_folder
 from mtf_grasp_app.settings import ConfigError
 
 FAKE_FLWR = """#!/bin/sh
@@ -48,6 +42,7 @@ def fake_flwr(tmp_path) -> dict[str, str]:
     return {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "FLWR_HOME": str(tmp_path / "home")}
 
 
+@pytest.mark.slow
 def test_a_dead_essential_process_ends_the_wait_at_once_and_stops_the_run(fake_flwr, tmp_path):
     answers = iter([None, "flower-superexec started by superlink (pid 1) exited"])
     started = time.monotonic()
@@ -63,6 +58,7 @@ def test_a_run_past_its_deadline_is_a_clear_failure(fake_flwr):
         flwr_run(fake_flwr, timeout=2)
 
 
+@pytest.mark.slow
 def test_run_status_waits_a_bounded_time(fake_flwr):
     started = time.monotonic()
     assert run_status(fake_flwr, 42, timeout=3) == "running"
@@ -104,16 +100,16 @@ def test_stop_processes_of_looks_again_after_a_scan_that_missed_a_process(tmp_pa
     sleeper = subprocess.Popen(["sleep", "300"], env={**os.environ, "FLWR_HOME": str(home)})
     try:
         deadline = time.monotonic() + 30
-        while sleeper.pid not in flower_processes.processes_of(home) and time.monotonic() < deadline:
+        while sleeper.pid not in processes_module.processes_of(home) and time.monotonic() < deadline:
             time.sleep(0.05)
-        real_scan, scans = flower_processes.processes_of, []
+        real_scan, scans = processes_module.processes_of, []
 
         def first_scan_misses(h):  # as a scan that falls inside the process's exec would
             scans.append(h)
             return [] if len(scans) == 1 else real_scan(h)
 
-        monkeypatch.setattr(flower_processes, "processes_of", first_scan_misses)
-        assert flower_processes.stop_processes_of(home, timeout=10) == []  # none had to be killed
+        monkeypatch.setattr(processes_module, "processes_of", first_scan_misses)
+        assert processes_module.stop_processes_of(home, timeout=10) == []  # none had to be killed
         assert sleeper.wait(timeout=5) == -signal.SIGTERM
     finally:
         sleeper.kill()
@@ -128,7 +124,7 @@ def test_a_stop_signal_becomes_interrupted_and_waits_for_the_cleanup(tmp_path):
     assert caught.value.signum == signal.SIGTERM
     cleaned = []
     with pytest.raises(Interrupted), stop_on_signals():
-        with flower_processes._cleaning_up():
+        with processes_module.cleaning_up():
             os.kill(os.getpid(), signal.SIGHUP)
             time.sleep(0.2)
             cleaned.append("done")  # not cut short
@@ -142,7 +138,12 @@ def test_fix_run_folder_names_the_folder_before_flower_starts(tmp_path, monkeypa
     assert values["output-dir"] == str(tmp_path / "outputs")
     assert values["run-name"].startswith("fedavg-synthetic-quantity-beta0.5-seed2-")
     assert run_dir == tmp_path / "outputs" / values["run-name"]
-    values, run_dir = fix_run_folder({"resume-from": str(tmp_path / "old" / "checkpoint.pt")})
+    checkpoint = tmp_path / "old" / "checkpoint.pt"
+    with pytest.raises(ConfigError, match="resume-from"):  # the ServerApp's own check, before Flower starts
+        fix_run_folder({"resume-from": str(checkpoint)})
+    checkpoint.parent.mkdir()
+    checkpoint.write_bytes(b"")
+    values, run_dir = fix_run_folder({"resume-from": str(checkpoint)})
     assert run_dir == tmp_path / "old" and "run-name" not in values
     with pytest.raises(ConfigError, match="run-name"):
         fix_run_folder({"run-name": "../x"})
@@ -158,10 +159,10 @@ def test_simulate_marks_a_run_cut_by_a_signal_interrupted(tmp_path, monkeypatch)
         (run_dir / "results.json").write_text(json.dumps({"status": "running", "rounds": [{"round": 1}]}))
         raise Interrupted(signal.SIGTERM)
 
-    monkeypatch.setattr(flower_processes, "flwr_run", killed_mid_run)
-    monkeypatch.setattr(flower_processes.FlowerProcesses, "superlink", lambda *a, **k: None)
+    monkeypatch.setattr(simulate_module, "flwr_run", killed_mid_run)
+    monkeypatch.setattr(FlowerProcesses, "superlink", lambda *a, **k: None)
     with pytest.raises(Interrupted):
-        flower_processes.simulate({"output-dir": str(tmp_path / "out"), "run-name": "cut"}, work_dir=tmp_path / "f")
+        simulate_module.simulate({"output-dir": str(tmp_path / "out"), "run-name": "cut"}, work_dir=tmp_path / "f")
     res = json.loads((run_dir / "results.json").read_text())
     assert res["status"] == "interrupted" and res["rounds"] == [{"round": 1}]
 
@@ -174,10 +175,10 @@ def test_simulate_marks_a_run_left_running_failed(tmp_path, monkeypatch):
         (run_dir / "results.json").write_text(json.dumps({"status": "running"}))
         return 7, "finished:failed"
 
-    monkeypatch.setattr(flower_processes, "flwr_run", server_app_died)
-    monkeypatch.setattr(flower_processes.FlowerProcesses, "superlink", lambda *a, **k: None)
-    status, _ = flower_processes.simulate({"output-dir": str(tmp_path / "out"), "run-name": "dead"},
-                                          work_dir=tmp_path / "f")
+    monkeypatch.setattr(simulate_module, "flwr_run", server_app_died)
+    monkeypatch.setattr(FlowerProcesses, "superlink", lambda *a, **k: None)
+    status, _ = simulate_module.simulate({"output-dir": str(tmp_path / "out"), "run-name": "dead"},
+                                         work_dir=tmp_path / "f")
     assert status == "finished:failed"
     res = json.loads((run_dir / "results.json").read_text())
     assert res["status"] == "failed" and "finished:failed" in res["final"]["error"]
@@ -186,8 +187,7 @@ def test_simulate_marks_a_run_left_running_failed(tmp_path, monkeypatch):
 def test_simulate_command_refuses_a_bad_value_before_flower_starts(tmp_path, monkeypatch, capsys):
     from mtf_grasp_app.commands import main
 
-    monkeypatch.setattr(flower_processes.FlowerProcesses, "superlink",
-                        lambda *a, **k: pytest.fail("Flower was started"))
+    monkeypatch.setattr(FlowerProcesses, "superlink", lambda *a, **k: pytest.fail("Flower was started"))
     assert main(["simulate", "--work-dir", str(tmp_path), "--run-config", "strategy=fedavg"]) == 2
     assert 'run config \'strategy\': --run-config \'strategy=fedavg\'' in capsys.readouterr().err
     assert main(["simulate", "--work-dir", str(tmp_path), "--run-config", 'run-name="../x"']) == 2

@@ -1,4 +1,4 @@
-"""Flower's simulation engine on an existing Ray cluster (issue 15, item 5).
+"""Flower's simulation engine on an existing Ray cluster.
 
 Fast: the address (``--ray-address``, ``RAY_ADDRESS``), Flower's rule for how many robots fit,
 the refusals before anything starts. Slow: a two-node Ray cluster on loopback, started and
@@ -25,8 +25,9 @@ from pathlib import Path
 
 import pytest
 
-from mtf_grasp_app.commands.flower_processes import free_port, processes_of, simulate, stop_processes_of
+from mtf_grasp_app.commands.processes import free_port, processes_of, stop_processes_of
 from mtf_grasp_app.commands.ray_cluster import RayCluster, RayClusterError, RayNode, cluster_address
+from mtf_grasp_app.commands.simulate import simulate
 
 
 def test_the_address_is_the_flag_else_ray_address_else_none():

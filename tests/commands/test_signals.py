@@ -1,4 +1,4 @@
-"""Real runs stopped by a signal or a dead process (issue 12, item 5; slow).
+"""Real runs stopped by a signal or a dead process (slow).
 
 ``mtf-grasp simulate`` and ``mtf-grasp deploy-local`` run as the user starts them, in a process of
 their own; a SIGTERM (``timeout 50 mtf-grasp simulate …``) or SIGINT (Ctrl-C) mid-run must leave no
@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 
 from mtf_grasp_app.commands.deploy_local import deploy_local, robot_node_configs
-from mtf_grasp_app.commands.flower_processes import FlowerRunError, _children_by_parent_flag, processes_of
+from mtf_grasp_app.commands.flwr_cli import FlowerRunError
+from mtf_grasp_app.commands.processes import _children_by_parent_flag, processes_of
 
 pytestmark = pytest.mark.slow
 

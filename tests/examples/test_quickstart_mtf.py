@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 from flwr.app import Context, RecordDict
 
-from mtf_grasp_app.commands.flower_processes import FlowerProcesses, flower_env, flwr_run, free_port, write_connection
+from mtf_grasp_app.commands.flwr_cli import flower_env, flwr_run, write_connection
+from mtf_grasp_app.commands.processes import FlowerProcesses, free_port
 from strategies.local_grid import LocalGrid
 from tests.conftest import REPO_ROOT
 
@@ -54,6 +55,7 @@ def example_modules(monkeypatch):
         del sys.modules[name]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("relay", ["server", "client"])
 def test_example_in_process(example_modules, tmp_path, relay):
     # Prepare
