@@ -16,6 +16,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -25,12 +26,11 @@ from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
-from mtf_grasp_app.commands.evaluate import recorded_held_out  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model  # noqa: E402
 from mtf_grasp_app.grasp.training import evaluate  # noqa: E402
-from mtf_grasp_app.settings import load_settings  # noqa: E402
+from mtf_grasp_app.settings import settings_from_model  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -67,10 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     for checkpoint in args.checkpoint:
         path = checkpoint / MODEL_FILE if checkpoint.is_dir() else checkpoint
         model, meta = load_model(path)
-        values = {**recorded_held_out(meta), "data-dir": args.data_dir, "image-size": int(meta["image_size"])}
-        if meta["crop_size"] is not None:
-            values["crop-size"] = int(meta["crop_size"])
-        spec = load_settings(values).data
+        # the model's held-out split and input, on the folder asked for
+        spec = dataclasses.replace(settings_from_model(meta).data, data_dir=str(args.data_dir))
         data = load_data(spec)
         train, test = GraspDataset(data.train, augment=False), GraspDataset(data.test, augment=False)
         as_saved, recomputed = recomputed_accuracy(model, train, test, args.batch_size, spec.seed)

@@ -415,11 +415,8 @@ def save_networks(folder: Path, settings: RunSettings, run: dict, epochs: int, i
     ``training_images`` counts the training split with any ``--extra-train-dir`` images.
     """
     for name, network in run["networks"].items():
-        save_model(folder / name / "model.pt", settings.model, network.state_dict(), settings.image_size,
-                   run["crop_size"], standardise_input=settings.standardise_input, dataset=settings.dataset,
-                   synthetic_version=settings.data.builtin_version,
-                   epochs=epochs, test_accuracy=run["history"][-1][name], split=settings.data.split,
-                   test_fraction=settings.data.test_fraction, seed=settings.seed,
+        save_model(folder / name / "model.pt", network.state_dict(), settings.to_run_config(),
+                   input_crop_size=run["crop_size"], epochs=epochs, test_accuracy=run["history"][-1][name],
                    init_seed=settings.seed if init_seed is None else init_seed, warmup_epochs=warmup_epochs,
                    training_images=run["training_images"])
 

@@ -42,7 +42,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
-from mtf_grasp_app.commands.evaluate import recorded_held_out  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset, mirror_sample, rotate_sample  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import load_model  # noqa: E402
@@ -50,7 +49,7 @@ from mtf_grasp_app.grasp.decode import decode_grasps, smooth_maps  # noqa: E402
 from mtf_grasp_app.grasp.geometry import Grasp  # noqa: E402
 from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
 from mtf_grasp_app.grasp.targets import render_targets  # noqa: E402
-from mtf_grasp_app.settings import load_settings  # noqa: E402
+from mtf_grasp_app.settings import settings_from_model  # noqa: E402
 
 #: The decoder's own σ (quality, angle, width), listed first.
 DEFAULT_BLUR = (2.0, 2.0, 1.0)
@@ -220,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     first_split: tuple[Path, object] | None = None
     for checkpoint in args.checkpoint:
         model, meta = load_model(checkpoint)
-        held_out = dataclasses.replace(load_settings(recorded_held_out(meta)).data, image_size=int(meta["image_size"]))
+        held_out = settings_from_model(meta).data  # the data and held-out split of the model's training
         if args.ensemble:
             if first_split is None:
                 first_split = (checkpoint, held_out)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -27,14 +26,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
-from mtf_grasp_app.commands.evaluate import recorded_held_out  # noqa: E402
 from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import load_model  # noqa: E402
 from mtf_grasp_app.grasp.decode import JAW_FRACTION, decode_grasps  # noqa: E402
 from mtf_grasp_app.grasp.geometry import Grasp  # noqa: E402
 from mtf_grasp_app.grasp.metric import is_grasp_success  # noqa: E402
-from mtf_grasp_app.settings import load_settings  # noqa: E402
+from mtf_grasp_app.settings import settings_from_model  # noqa: E402
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -71,8 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)
     model, meta = load_model(args.checkpoint)
-    # the held-out split the model's training used, where its model.pt records it (else the defaults')
-    spec = dataclasses.replace(load_settings(recorded_held_out(meta)).data, image_size=int(meta["image_size"]))
+    # the data and held-out split the model's training used, as its model.pt records them
+    spec = settings_from_model(meta).data
     data = load_data(spec)
     print(f"{args.checkpoint}: {meta['model']}, {meta['image_size']} px, held-out split "
           f"{spec.split} / {spec.test_fraction} / seed {spec.seed}")

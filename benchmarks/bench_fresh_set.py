@@ -47,7 +47,7 @@ from mtf_grasp_app.data.dataset import GraspDataset  # noqa: E402
 from mtf_grasp_app.data.loading import load_data  # noqa: E402
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model  # noqa: E402
 from mtf_grasp_app.grasp.training import top_grasp_succeeds  # noqa: E402
-from mtf_grasp_app.settings import UNRECORDED_VALUES, load_settings  # noqa: E402
+from mtf_grasp_app.settings import recorded_settings  # noqa: E402
 
 #: The run-config keys that decide which images a run trained and was tested on, and how they were prepared.
 DATA_KEYS = ("dataset", "data-dir", "categories", "synthetic-images", "synthetic-version", "split",
@@ -103,7 +103,7 @@ def score(folder: Path, fresh: Path, cache: dict) -> Scored:
     ``cache`` keeps each prepared dataset, keyed by its data spec, across the models.
     """
     config, recorded = run_config(folder)
-    settings = load_settings({**UNRECORDED_VALUES, **{key: config[key] for key in DATA_KEYS if key in config}})
+    settings = recorded_settings({key: config[key] for key in DATA_KEYS if key in config})
     model, _ = load_model(folder / MODEL_FILE)
     spec = settings.data
     if spec not in cache:

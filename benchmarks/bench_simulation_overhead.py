@@ -40,8 +40,8 @@ from pathlib import Path
 import numpy as np
 from flwr.app import Array, ArrayRecord
 
-from mtf_grasp_app.commands.flower_processes import simulate
 from mtf_grasp_app.commands.options import read_run_config_args
+from mtf_grasp_app.commands.simulate import simulate
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.federation.robot import Phase, evaluate_arrays, load_robot_data, new_model, train_robot
 from mtf_grasp_app.grasp.threads import configure_threads

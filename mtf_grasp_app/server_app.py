@@ -4,6 +4,9 @@ Strategies (run config ``strategy``): ``mtf-avg`` / ``mtf-nova`` (:class:`strate
 with FedAvg / FedNova at both tiers), ``fedavg`` (Flower's own FedAvg) and ``fednova``
 (:class:`strategies.FedNova`). All four use the same ClientApp. The runners and the pre-flight
 checks live in :mod:`mtf_grasp_app.federation.run`.
+
+The global model starts from ``resume-from``'s checkpoint, else from ``initial-model``'s model file
+(:mod:`mtf_grasp_app.federation.initial_model`), else from fresh weights seeded by ``seed``.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from flwr.common import log
 from flwr.serverapp import Grid, ServerApp
 
 from mtf_grasp_app.federation.delivery import deliver_final_model
+from mtf_grasp_app.federation.initial_model import InitialModel, load_initial_model
 from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.federation.results import RunRecorder, claim_run_folder, load_checkpoint
 from mtf_grasp_app.federation.robot import new_model
@@ -34,18 +38,30 @@ def main(grid: Grid, context: Context) -> None:
     """Run one federated experiment as the run config describes."""
     settings = load_settings(context.run_config)
     checkpoint = load_checkpoint(settings.resume_from) if settings.resume_from else None
+    # a resume continues from its checkpoint; its results keep the record of where the run first started
+    initial = load_initial_model(settings) if checkpoint is None else None
     # checked (resume config, no overwrite) and locked before anything is written into it
     with claim_run_folder(settings, checkpoint) as run_dir:
-        _run(grid, settings, checkpoint, run_dir)
+        _run(grid, settings, checkpoint, initial, run_dir)
 
 
-def _run(grid: Grid, settings: RunSettings, checkpoint: dict[str, Any] | None, run_dir: Path) -> None:
-    """The run itself, in a run folder this process holds."""
+def _initial_arrays(settings: RunSettings, checkpoint: dict[str, Any] | None,
+                   initial: InitialModel | None) -> tuple[ArrayRecord, int]:
+    """The global model the run starts from, and its parameter count."""
     model = new_model(settings)
     if checkpoint is not None:
         model.load_state_dict(checkpoint["state_dict"])
-    arrays = ArrayRecord(model.state_dict())
-    recorder = RunRecorder(run_dir, settings, arrays.count_bytes(), count_parameters(model))
+    elif initial is not None:
+        model.load_state_dict(initial.state_dict)
+    return ArrayRecord(model.state_dict()), count_parameters(model)
+
+
+def _run(grid: Grid, settings: RunSettings, checkpoint: dict[str, Any] | None, initial: InitialModel | None,
+         run_dir: Path) -> None:
+    """The run itself, in a run folder this process holds."""
+    arrays, parameters = _initial_arrays(settings, checkpoint, initial)
+    recorder = RunRecorder(run_dir, settings, arrays.count_bytes(), parameters,
+                           None if initial is None else initial.record())
     first_round = 1
     if checkpoint is not None:
         recorder.restore(checkpoint["results"])
@@ -53,6 +69,8 @@ def _run(grid: Grid, settings: RunSettings, checkpoint: dict[str, Any] | None, r
         log(logging.INFO, "Resuming %s after round %d", run_dir, first_round - 1)
     log(logging.INFO, "Run folder: %s (strategy %s, %s, %s partitioning)", run_dir, settings.strategy,
         settings.model, settings.partitioning)
+    if initial is not None:
+        log(logging.INFO, "Starting from %s (sha256 %s)", initial.path, initial.sha256[:12])
 
     metered = MeteredGrid(grid)
     try:

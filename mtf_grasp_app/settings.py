@@ -14,16 +14,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from mtf_grasp_app.data.loading import DATASETS, DataSpec
-from mtf_grasp_app.data.partitioning import PARTITIONINGS, PartitionSpec
-from mtf_grasp_app.data.splits import SPLITS
-from mtf_grasp_app.data.synthetic import (
+# Names and specs only, from the data layer's leaf module: no reader, cv2 or generator is loaded here.
+from mtf_grasp_app.data.specs import (
+    DATASETS,
     DEFAULT_GENERATOR_VERSION,
     DEFAULT_IMAGES,
     GENERATOR_VERSIONS,
     MAX_IMAGES,
-    UNRECORDED_GENERATOR_VERSION,
+    PARTITIONINGS,
+    SPLITS,
+    DataSpec,
+    PartitionSpec,
 )
+from mtf_grasp_app.errors import ConfigError
 from mtf_grasp_app.grasp.devices import check_device_name
 from mtf_grasp_app.grasp.models import MODEL_NAMES
 from mtf_grasp_app.grasp.optim import OPTIMIZERS
@@ -32,13 +35,15 @@ from strategies.claims import DEFAULT_MAX_NUM_EXAMPLES
 from strategies.mtf_grasp import RELAYS
 from strategies.ranking import GROUPINGS
 
-__all__ = ["CHOICES", "ConfigError", "EVALUATIONS", "RunSettings", "STRATEGIES", "UNRECORDED_VALUES", "load_settings"]
+__all__ = ["CHOICES", "ConfigError", "EVALUATIONS", "RunSettings", "STRATEGIES", "UNRECORDED_VALUES",
+           "check_data_paths", "load_settings", "model_run_config", "recorded_settings", "settings_from_model"]
 
 STRATEGIES = ("mtf-avg", "mtf-nova", "fedavg", "fednova")
 
-#: What a key meant in a recorded run config (a results.json's, a checkpoint's) written before the key
-#: existed, where that differs from today's default: runs before session 22 read version 1 of the built-in set.
-UNRECORDED_VALUES: dict[str, object] = {"synthetic-version": UNRECORDED_GENERATOR_VERSION}
+#: What a key meant in a recorded run config (a results.json's, a checkpoint's, a model file's) written before
+#: the key existed, where that differs from today's default: a file that records no synthetic-version read
+#: version 1. The one spelling of that rule (applied by :func:`recorded_settings`).
+UNRECORDED_VALUES: dict[str, object] = {"synthetic-version": 1}
 EVALUATIONS = ("server", "robots")
 # Each choice list is owned by the module that implements it; only the two above live here.
 CHOICES = {
@@ -53,14 +58,6 @@ CHOICES = {
     "evaluation": EVALUATIONS,
     "robust_aggregation": ("none", *ROBUST_RULES),
 }
-
-
-class ConfigError(ValueError):
-    """A run-config key is unknown or has an invalid value."""
-
-    def __init__(self, key: str, message: str) -> None:
-        super().__init__(f"run config '{key}': {message}")
-        self.key = key
 
 
 @dataclass(frozen=True)
@@ -108,6 +105,7 @@ class RunSettings:
     output_dir: str = "outputs"
     run_name: str = ""
     resume_from: str = ""
+    initial_model: str = ""
     min_robots: int = 7
     min_updates: int = 1
     max_num_examples: int = DEFAULT_MAX_NUM_EXAMPLES
@@ -318,9 +316,22 @@ def _check_paths(s: RunSettings) -> None:
     """The files the server itself reads (robots check their own data where they load it)."""
     if s.resume_from and not Path(s.resume_from).expanduser().exists():
         raise ConfigError("resume-from", f"checkpoint {s.resume_from} does not exist")
+    if s.initial_model and not s.resume_from and not Path(s.initial_model).expanduser().exists():
+        # its content is read and matched to the run where the model is built (federation/initial_model.py);
+        # a resume starts from its checkpoint instead
+        raise ConfigError("initial-model", f"model file {s.initial_model} does not exist")
     _check_output_dir(s.output_dir)
     if s.evaluation == "robots":
         return  # the server reads no dataset
+    check_data_paths(s)
+
+
+def check_data_paths(s: RunSettings) -> None:
+    """Stop with a ConfigError unless the dataset's folder (``data-dir``) and ``categories`` file are there.
+
+    Part of :func:`load_settings`' path checks; the commands that read the dataset themselves
+    (``train-central``, ``partition``) call it alone, before loading anything.
+    """
     if s.dataset != "synthetic" and not s.data_dir:
         raise ConfigError("data-dir", f"dataset {s.dataset!r} needs data-dir (the dataset folder)")
     if s.data_dir and not Path(s.data_dir).expanduser().is_dir():
@@ -377,3 +388,50 @@ def load_settings(run_config: Mapping[str, object], check_paths: bool = True) ->
     if check_paths:
         _check_paths(settings)
     return settings
+
+
+def recorded_settings(run_config: Mapping[str, object]) -> RunSettings:
+    """The settings of a recorded run config (a results.json's, a checkpoint's, a model file's).
+
+    A key the record lacks was written before the key existed: it takes :data:`UNRECORDED_VALUES`,
+    else today's default. Paths are not checked (the record may come from another machine).
+
+    Raises
+    ------
+    ConfigError
+        Naming the first recorded key this version does not know or whose value it refuses.
+    """
+    return load_settings({**UNRECORDED_VALUES, **run_config}, check_paths=False)
+
+
+#: Model-file format 1 (no ``config``): its snake-case fields and the run-config key each recorded.
+_FORMAT_1_FIELDS = {"model": "model", "image_size": "image-size", "crop_size": "crop-size",
+                    "standardise_input": "standardise-input", "dataset": "dataset",
+                    "synthetic_version": "synthetic-version", "strategy": "strategy", "rounds": "num-server-rounds",
+                    "split": "split", "test_fraction": "test-fraction", "seed": "seed"}
+
+
+def model_run_config(meta: Mapping[str, object]) -> dict[str, object]:
+    """The run-config keys and values a model file records (its fields as ``load_model`` returns them).
+
+    A format-2 file holds the run config whole (``config``). A format-1 file recorded a few keys as
+    snake-case fields; a field there holding None said the key did not apply (``crop_size``: whole
+    images; ``synthetic_version``: a data-dir set, not the built-in one), so the key gets today's default.
+    """
+    config = meta.get("config")
+    if isinstance(config, Mapping):
+        return dict(config)
+    defaults = RunSettings().to_run_config()
+    return {key: defaults[key] if meta[field] is None else meta[field]
+            for field, key in _FORMAT_1_FIELDS.items() if field in meta}
+
+
+def settings_from_model(meta: Mapping[str, object]) -> RunSettings:
+    """The settings a model file's model was trained with: :func:`recorded_settings` of :func:`model_run_config`.
+
+    Raises
+    ------
+    ConfigError
+        A recorded key or value this version refuses (the caller names the file).
+    """
+    return recorded_settings(model_run_config(meta))

@@ -10,14 +10,14 @@ model-input pixels).
 Which images (``--split``):
 
 * ``held-out`` (default): the test split that training held out — the run config's ``split``,
-  ``test-fraction`` and ``seed`` (``--run-config`` as for training; each defaults to the one the
-  model file records — train-central's and a federated run's record all three — else the settings'
-  default);
+  ``test-fraction``, ``seed`` and, for the built-in set, ``synthetic-images`` (``--run-config`` as for
+  training; each defaults to the one the model file records, :func:`mtf_grasp_app.settings.settings_from_model`:
+  a model file holds its run config whole, an older one some of these keys);
 * ``all``: every image, for data the model never saw (e.g. real images for a synthetic-trained model).
 
 ``--max-images`` keeps the first N of them, in the dataset's order. The built-in synthetic set's labels are
 those of generator version ``synthetic-version``: the flag's, else the one the model was trained on (a model
-file from before session 22 records none: version 1), else the settings' default.
+file that records none was trained on version 1), else the settings' default.
 
 Outputs in ``--out``:
 
@@ -26,8 +26,9 @@ Outputs in ``--out``:
   (:func:`mtf_grasp_app.grasp.metric.match_grasp`), that rectangle's index and opening, the
   predicted grasp (centre, angle in degrees, opening, jaw; original image pixels, as
   ``mtf-grasp predict`` prints it) and its quality; an image without a grasp has empty grasp fields;
-* ``summary.json``: accuracy, counts, per-category accuracy, the model file and its metadata, the
-  data and split used and the command's arguments;
+* ``summary.json``: accuracy, counts, per-category accuracy (each with its 95 % Wilson interval:
+  ``accuracy-interval-95``, per category ``interval-95``; ``few-images`` says when fewer than 30 images
+  carry the figure), the model file and its metadata, the data and split used and the command's arguments;
 * ``worst-NN-<sample>.png``: the ``--worst`` worst images (failures first, lowest IoU first), drawn
   as ``mtf-grasp predict`` draws (:func:`mtf_grasp_app.commands.overlays.draw_prediction`: ground
   truth green, prediction red).
@@ -57,12 +58,13 @@ from mtf_grasp_app.data.images import read_rgb
 from mtf_grasp_app.data.loading import DataSpec, dataset_records, load_data
 from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.data.samples import SampleFiles
-from mtf_grasp_app.data.synthetic import UNRECORDED_GENERATOR_VERSION
+from mtf_grasp_app.errors import ArgumentError, DataError
 from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model
 from mtf_grasp_app.grasp.metric import match_grasp
+from mtf_grasp_app.grasp.stats import describe_share, few_images_note, wilson_interval
 from mtf_grasp_app.grasp.threads import configure_threads
-from mtf_grasp_app.settings import ConfigError, load_settings
+from mtf_grasp_app.settings import UNRECORDED_VALUES, ConfigError, load_settings, model_run_config, settings_from_model
 
 __all__ = ["CSV_COLUMNS", "SPLITS", "ImageResult", "SelectedImage", "configure_parser", "evaluate_images", "run",
            "worst_first"]
@@ -80,24 +82,9 @@ _PRINTED_CATEGORIES = 10
 #: Run-config keys the command offers as flags (the held-out protocol and the rest via --run-config).
 _SETTING_FLAGS = ("dataset", "data-dir", "categories", "synthetic-version", "test-fraction", "seed")
 
-#: The run-config keys that fix the held-out images and their labels, the model file's field for each and its type.
-_HELD_OUT_FIELDS = (("split", "split", str), ("test-fraction", "test_fraction", float), ("seed", "seed", int),
-                    ("synthetic-version", "synthetic_version", int))
-
-
-def recorded_held_out(meta: dict[str, Any]) -> dict[str, object]:
-    """The run-config values of the held-out images and their labels that a model file records.
-
-    train-central's and a federated run's ``model.pt`` record ``split``, ``test-fraction``, ``seed`` and
-    the built-in set's ``synthetic_version`` (None when trained on a ``data-dir``); a field held with
-    another type is left out, and a file without ``synthetic_version`` gets
-    :data:`~mtf_grasp_app.data.synthetic.UNRECORDED_GENERATOR_VERSION`, the built-in set of its time.
-    """
-    recorded = {key: meta[field] for key, field, kind in _HELD_OUT_FIELDS
-                if isinstance(meta.get(field), kind) and not isinstance(meta.get(field), bool)}
-    if "synthetic_version" not in meta:
-        recorded["synthetic-version"] = UNRECORDED_GENERATOR_VERSION
-    return recorded
+#: The run-config keys that fix the held-out images and their labels: each from the command line, else the model
+#: file's (what its training held out).
+_HELD_OUT_KEYS = ("split", "test-fraction", "seed", "synthetic-images", "synthetic-version")
 
 
 @dataclass
@@ -220,30 +207,31 @@ def _data_spec(args: argparse.Namespace, meta: dict[str, Any], checkpoint: Path)
     image_size = int(meta["image_size"])
     requested_size = _requested(args, overrides, "image-size")
     if requested_size is not None and int(requested_size) != image_size:  # type: ignore[call-overload]
-        raise ValueError(f"{checkpoint}: the model takes {image_size} px inputs, but image size {requested_size} "
-                         f"was asked for; leave --image-size out (the model file's size is used)")
+        raise ArgumentError(f"{checkpoint}: the model takes {image_size} px inputs, but image size {requested_size} "
+                            f"was asked for; leave --image-size out (the model file's size is used)")
     values["image-size"] = image_size
-    # The held-out split is (split, test-fraction, seed): each from the command line, else the model file's
-    sources, recorded = {}, recorded_held_out(meta)
-    for key, _, _ in _HELD_OUT_FIELDS:
+    # The held-out split and its labels: each key from the command line, else the model file's
+    try:
+        trained = settings_from_model(meta).to_run_config()
+    except ConfigError as error:  # a corrupt or hand-edited model file
+        raise DataError(f"{checkpoint}: its recorded {error}") from None
+    sources, recorded = {}, model_run_config(meta)
+    for key in _HELD_OUT_KEYS:
         if key in values:
             sources[key] = f"--{key} / --run-config" if key in _SETTING_FLAGS else "--run-config"
-        elif key in recorded:
-            values[key], sources[key] = recorded[key], "the model file"
-            if key == "synthetic-version" and "synthetic_version" not in meta:
-                sources[key] = f"the model file's time (it records none: version {UNRECORDED_GENERATOR_VERSION})"
+            continue
+        values[key] = trained[key]
+        if key in recorded:
+            sources[key] = "the model file"
+        elif key in UNRECORDED_VALUES:
+            sources[key] = f"the model file's time (it records none: {UNRECORDED_VALUES[key]})"
         else:
             sources[key] = "the settings' default"
     if args.crop_size is not None:
         values["crop-size"] = args.crop_size
     elif meta["crop_size"] is not None:
         values["crop-size"] = int(meta["crop_size"])
-    try:
-        settings = load_settings(values)
-    except ConfigError as error:
-        if sources.get(error.key) == "the model file":  # a corrupt or hand-edited model file
-            raise ValueError(f"{checkpoint}: its recorded {error}") from None
-        raise
+    settings = load_settings(values)
     spec = settings.data
     if meta["crop_size"] is None and spec.input_crop_size is not None and args.crop_size is None:
         log(logging.WARNING, "%s was trained on whole images (no crop); %s images are cut to crop-size %d around "
@@ -318,10 +306,13 @@ def _summary(results: list[ImageResult], args: argparse.Namespace, checkpoint: P
     categories: dict[str, dict[str, float]] = {}
     for name in sorted({r.category for r in results}):
         scored = [r.success for r in results if r.category == name]
-        categories[name] = {"count": len(scored), "accuracy": sum(scored) / len(scored)}
+        categories[name] = {"count": len(scored), "accuracy": sum(scored) / len(scored), "successes": sum(scored),
+                            "interval-95": list(wilson_interval(sum(scored), len(scored)))}
     successes = sum(r.success for r in results)
     return {
         "accuracy": successes / len(results),
+        "accuracy-interval-95": list(wilson_interval(successes, len(results))),  # Wilson score interval
+        "few-images": few_images_note(len(results)) or None,
         "successes": successes,
         "count": len(results),
         "no-grasp": len(results) - len(found),
@@ -366,9 +357,9 @@ def _check_counts(args: argparse.Namespace) -> None:
     for name in ("max_images", "batch_size", "crop_size"):
         value = getattr(args, name)
         if value is not None and value < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+            raise ArgumentError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     if args.worst < 0:
-        raise ValueError(f"--worst must be >= 0, got {args.worst}")
+        raise ArgumentError(f"--worst must be >= 0, got {args.worst}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -383,8 +374,8 @@ def run(args: argparse.Namespace) -> int:
     configure_threads(args.threads)
     items, source = _selected_items(spec, args.split, args.max_images)
     if not items:
-        raise ValueError(f"{source}: no image selected (--split {args.split}, --max-images {args.max_images})")
-    origins = "; ".join(f"{key} from {held_out[f'{key}-from']}" for key, _, _ in _HELD_OUT_FIELDS)
+        raise ArgumentError(f"{source}: no image selected (--split {args.split}, --max-images {args.max_images})")
+    origins = "; ".join(f"{key} from {held_out[f'{key}-from']}" for key in _HELD_OUT_KEYS)
     which = (f"held-out split ({held_out['split']}, test-fraction {held_out['test-fraction']}, "
              f"seed {held_out['seed']}; {origins})" if args.split == "held-out" else "all images")
     log(logging.INFO, "evaluate %s (%s, %d px, crop %s) on %d %s images of %s: %s", checkpoint, meta["model"],
@@ -399,13 +390,13 @@ def run(args: argparse.Namespace) -> int:
                        time.perf_counter() - started)
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
     print(f"{meta['model']} from {checkpoint} on {len(results)} {spec.dataset} images ({which})")
-    print(f"grasp accuracy {summary['accuracy']:.1%} ({summary['successes']}/{summary['count']}), "
+    print(f"grasp accuracy {describe_share(summary['successes'], summary['count'])}, "
           f"no grasp found on {summary['no-grasp']}")
     per_category = summary["per-category"]
     if len(per_category) > _PRINTED_CATEGORIES:  # e.g. object ids where no categories file was found
         print(f"  accuracy of each of {len(per_category)} categories in {out / SUMMARY_FILE}")
     else:
         for name, row in per_category.items():
-            print(f"  {name:<20} {row['accuracy']:>6.1%} of {row['count']}")
+            print(f"  {name:<20} {describe_share(row['successes'], row['count'])}")
     print(f"wrote {out / PER_IMAGE_FILE}, {out / SUMMARY_FILE} and {len(overlays)} overlays in {out}")
     return 0

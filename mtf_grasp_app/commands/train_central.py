@@ -16,14 +16,25 @@ The data, model, batch size, learning rate, optimiser (and SGD's momentum), seed
 pyproject); only the centralised schedule (:class:`CentralSchedule`: epochs, per-epoch learning-rate
 schedule, zoom) is its own.
 
-Outputs (``--out``): ``model.pt`` (state dict, model name, image size, crop size, dataset, the built-in
-set's generator version, the held-out split's split, test fraction and seed;
-:func:`mtf_grasp_app.grasp.checkpoint.save_model`) and ``history.json`` (per-epoch figures and the baselines).
+Outputs (``--out``): ``model.pt`` (the weights with the run config whole, the epochs and the final test
+accuracy; :func:`mtf_grasp_app.grasp.checkpoint.save_model`) and ``history.json`` (per-epoch figures and the
+baselines).
+
+``--initial-model PATH`` (run config ``initial-model``) starts from a saved model of the same network
+instead of fresh weights (:mod:`mtf_grasp_app.federation.initial_model`); the "untrained" baseline is
+then that model before training, and ``history.json`` and ``model.pt`` record the file's path and SHA-256.
+
+``--folds K [--fold-by image|object]`` (:func:`cross_validate`) measures instead by K-fold cross-validation,
+for sets too small for one held-out split to say much: every image is scored once, by a model
+trained the same way on the other folds. It prints each fold's accuracy with its 95 % Wilson
+interval, the mean over folds with its t interval and the pooled ``k/n`` with its Wilson interval
+(:mod:`mtf_grasp_app.grasp.stats`), and writes ``folds.json`` and ``folds.csv`` (no ``model.pt``).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import json
 import logging
@@ -38,26 +49,35 @@ import torch
 from flwr.common import log
 
 from mtf_grasp_app.commands.options import add_run_config_option, add_setting_options, settings_from_args
+from mtf_grasp_app.data.categories import object_ids_from_z_txt
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSplits, load_data
+from mtf_grasp_app.data.preprocess import PreparedArrays
+from mtf_grasp_app.data.splits import FOLD_BY, fold_indices
+from mtf_grasp_app.federation.initial_model import load_initial_model, model_file_fields
 from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, save_model
 from mtf_grasp_app.grasp.decode import JAW_FRACTION
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.metric import grasp_accuracy
 from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.grasp.stats import describe_share, mean_interval, wilson_interval
 from mtf_grasp_app.grasp.threads import configure_threads
 from mtf_grasp_app.grasp.training import EvalStats, evaluate, train_local
-from mtf_grasp_app.settings import RunSettings
+from mtf_grasp_app.settings import ConfigError, RunSettings
 
 __all__ = [
     "LR_SCHEDULES",
     "PAPER_SCHEDULE_EPOCHS",
     "CentralResult",
     "CentralSchedule",
+    "CrossValidation",
+    "FoldResult",
     "configure_parser",
+    "cross_validate",
     "epoch_learning_rate",
     "fixed_grasp_accuracy",
+    "fold_object_ids",
     "run",
     "train_central",
 ]
@@ -126,6 +146,7 @@ class CentralResult:
     seconds: float
     checkpoint: str | None = None
     history: str | None = None
+    initial_model: dict[str, str] | None = None  # path and sha256 of run config initial-model's file
 
 
 def fixed_grasp_accuracy(data: DataSplits) -> tuple[float, dict[str, float]]:
@@ -174,7 +195,7 @@ def _train_epochs(net: torch.nn.Module, settings: RunSettings, schedule: Central
 
 
 def train_central(settings: RunSettings, schedule: CentralSchedule | None = None,
-                  out: str | Path | None = None) -> CentralResult:
+                  out: str | Path | None = None, data: DataSplits | None = None) -> CentralResult:
     """Train one model on the whole training split, evaluating the test split after every epoch.
 
     Parameters
@@ -187,6 +208,9 @@ def train_central(settings: RunSettings, schedule: CentralSchedule | None = None
         Epochs, learning-rate schedule and zoom (default ``CentralSchedule()``).
     out : str or Path or None
         Folder for ``model.pt`` and ``history.json``; None writes nothing.
+    data : DataSplits, optional
+        The train and test parts to use instead of ``settings.data``'s split (one fold of
+        :func:`cross_validate`); pass ``out=None`` with it, since ``model.pt`` records the settings' split.
 
     Returns
     -------
@@ -194,12 +218,16 @@ def train_central(settings: RunSettings, schedule: CentralSchedule | None = None
     """
     schedule = schedule or CentralSchedule()
     started = time.perf_counter()
-    data = load_data(settings.data)
+    initial = load_initial_model(settings)  # before the data: a wrong file stops at once
+    data = load_data(settings.data) if data is None else data
     train_set = GraspDataset(data.train, augment=settings.augment, zoom=schedule.zoom, seed=settings.seed,
                              mirror=settings.augment_mirror)
     test_set = GraspDataset(data.test, augment=False)
     torch.manual_seed(settings.seed)
     net = build_model(settings.model, standardise_input=settings.standardise_input)
+    if initial is not None:
+        net.load_state_dict(initial.state_dict)
+        log(logging.INFO, "starting from %s (sha256 %s)", initial.path, initial.sha256[:12])
     untrained, baselines = _baselines(net, data, test_set, schedule.eval_batch_size)
     log(logging.INFO, "train-central %s on %s: %d train / %d test images; baselines: untrained %.1f%%, fixed grasp "
         "%.1f%%", settings.model, settings.dataset, len(data.train), len(data.test), 100 * untrained.accuracy,
@@ -210,7 +238,8 @@ def train_central(settings: RunSettings, schedule: CentralSchedule | None = None
     result = CentralResult(config=json.loads(json.dumps(config)), num_train=len(data.train), num_test=len(data.test),
                            baselines=baselines, epochs=history,
                            final_accuracy=history[-1]["test_accuracy"] if history else untrained.accuracy,
-                           seconds=time.perf_counter() - started)
+                           seconds=time.perf_counter() - started,
+                           initial_model=None if initial is None else initial.record())
     if out is not None:
         _write_outputs(Path(out), net, settings, schedule, data, result)
     return result
@@ -220,12 +249,9 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
                    data: DataSplits, result: CentralResult) -> None:
     """``model.pt`` (the one model format) and ``history.json``."""
     checkpoint = save_model(
-        folder / MODEL_FILE, settings.model, net.state_dict(), settings.image_size,
-        data.train.crop_size,  # None: whole images (Jacquard)
-        standardise_input=settings.standardise_input,
-        dataset=settings.dataset, synthetic_version=settings.data.builtin_version, epochs=schedule.epochs,
-        test_accuracy=float(result.final_accuracy), split=settings.data.split,
-        test_fraction=settings.data.test_fraction, seed=settings.seed,
+        folder / MODEL_FILE, net.state_dict(), settings.to_run_config(),
+        input_crop_size=data.train.crop_size,  # None: whole images (Jacquard)
+        epochs=schedule.epochs, test_accuracy=float(result.final_accuracy), **model_file_fields(result.initial_model),
     )
     history_path = folder / "history.json"
     result.checkpoint, result.history = str(checkpoint), str(history_path)
@@ -233,10 +259,210 @@ def _write_outputs(folder: Path, net: torch.nn.Module, settings: RunSettings, sc
     log(logging.INFO, "saved %s and %s", checkpoint, history_path)
 
 
+# ----------------------------------------------------------------------------------- cross-validation
+@dataclass
+class FoldResult:
+    """One fold: a model trained on the other folds, scored on this one (its last epoch's accuracy)."""
+
+    fold: int  # 1-based
+    num_train: int
+    num_test: int
+    successes: int
+    accuracy: float
+    interval: tuple[float, float]  # 95 % Wilson interval of successes / num_test
+    test_loss: float
+    baselines: dict[str, float]  # "untrained" and "fixed_grasp" accuracy on this fold
+    sample_ids: list[str]  # the fold's images
+    object_ids: list[str]  # the fold's objects, in order of first appearance
+    seconds: float
+
+
+@dataclass
+class CrossValidation:
+    """What :func:`cross_validate` measured (``folds.json`` is its :func:`dataclasses.asdict`).
+
+    ``mean_accuracy ± mean_half_width`` is Student's t interval over the folds' accuracies
+    (:func:`~mtf_grasp_app.grasp.stats.mean_interval`); ``pooled_*`` count every image once, each
+    scored by the model that did not train on it, with the Wilson interval of the pooled share.
+    """
+
+    config: dict[str, Any]
+    fold_by: str
+    num_images: int
+    num_objects: int
+    folds: list[FoldResult]
+    mean_accuracy: float
+    mean_half_width: float
+    pooled_successes: int
+    pooled_count: int
+    pooled_interval: tuple[float, float]
+    seconds: float
+    summary: str | None = None
+    table: str | None = None
+
+
+def _all_images(data: DataSplits) -> PreparedArrays:
+    """The train and test parts of ``data`` as one set, in sample-id order."""
+    parts = (data.train, data.test)
+    rows = [(part, row) for part in parts for row in range(len(part))]
+    rows.sort(key=lambda item: item[0].sample_ids[item[1]])
+    categories = None if any(part.categories is None for part in parts) else [p.categories[r] for p, r in rows]
+    return PreparedArrays(
+        inputs=np.stack([np.asarray(p.inputs[r]) for p, r in rows]), grasps=[p.grasps[r] for p, r in rows],
+        sample_ids=[p.sample_ids[r] for p, r in rows], object_ids=[p.object_ids[r] for p, r in rows],
+        categories=categories, image_size=data.train.image_size, crop_size=data.train.crop_size,
+        transforms=np.stack([p.transforms[r] for p, r in rows]), cache_path=data.train.cache_path,
+    )
+
+
+def fold_object_ids(settings: RunSettings, images: PreparedArrays) -> list[str]:
+    """Each image's object: from the ``categories`` file when it is Cornell's ``z.txt``, else as the reader set it.
+
+    The reader takes objects from ``data-dir/z.txt``; a ``z.txt`` given as ``categories`` elsewhere (as in
+    Cornell's own layout, one per sub-folder) names them too. An image it does not list is its own object.
+    """
+    categories = Path(settings.categories).expanduser() if settings.categories else None
+    if categories is not None and categories.suffix.lower() == ".txt" and settings.dataset in ("synthetic", "cornell"):
+        objects = object_ids_from_z_txt(categories)
+        return [objects.get(sample, own) for sample, own in zip(images.sample_ids, images.object_ids, strict=True)]
+    return list(images.object_ids)
+
+
+def cross_validate(settings: RunSettings, folds: int, fold_by: str = "image", schedule: CentralSchedule | None = None,
+                   out: str | Path | None = None) -> CrossValidation:
+    """K-fold cross-validation of :func:`train_central` on every image of ``settings.data``.
+
+    The images (train and test parts of the settings' split together) are cut into ``folds`` folds
+    (:func:`~mtf_grasp_app.data.splits.fold_indices`): ``fold_by="image"`` shuffles them with the
+    seed, ``"object"`` keeps every view of one object in one fold (objects from
+    :func:`fold_object_ids`). Each fold is scored by a model trained from scratch, with the
+    settings and ``schedule``, on the other folds, so every image is scored exactly once.
+
+    Parameters
+    ----------
+    settings : RunSettings
+        As for :func:`train_central`; ``split`` and ``test-fraction`` play no part.
+    folds : int
+        K, at least 2 and at most the number of images (objects for ``fold_by="object"``).
+    fold_by : {"image", "object"}
+        What one fold keeps together.
+    schedule : CentralSchedule, optional
+        Each fold's training schedule (default ``CentralSchedule()``).
+    out : str or Path or None
+        Folder for ``folds.json`` and ``folds.csv``; None writes nothing. No ``model.pt`` is
+        written: a fold's model is only ever scored on its fold, which the model file's held-out
+        protocol (split, test fraction, seed) cannot name.
+
+    Returns
+    -------
+    CrossValidation
+
+    Raises
+    ------
+    ConfigError
+        ``fold_by="object"`` where no image has an object of its own (no ``z.txt``): key ``categories``.
+    ValueError
+        Fewer images (objects) than folds, or an unknown ``fold_by``.
+    """
+    schedule = schedule or CentralSchedule()
+    started = time.perf_counter()
+    data = load_data(settings.data)
+    images = _all_images(data)
+    object_ids = fold_object_ids(settings, images)
+    if fold_by == "object" and object_ids == images.sample_ids:
+        raise ConfigError("categories", "object-wise folds need each image's object; give Cornell's z.txt as "
+                                        "categories (or put it in data-dir)")
+    parts = fold_indices(fold_by, object_ids, folds, settings.seed)
+    if settings.initial_model:
+        log(logging.WARNING, "every fold starts from %s: images that model trained on are no longer held out",
+            settings.initial_model)
+    results = []
+    for number, test_idx in enumerate(parts, start=1):
+        train_idx = np.setdiff1d(np.arange(len(images)), test_idx)
+        train, test = images.subset(train_idx), images.subset(test_idx)
+        fold_data = dataclasses.replace(data, train=train, test=test, train_categories=list(train.categories or []))
+        log(logging.INFO, "fold %d/%d: %d train / %d test images", number, folds, len(train), len(test))
+        result = train_central(settings, schedule, out=None, data=fold_data)
+        successes = round(result.final_accuracy * result.num_test)  # accuracy is successes / count exactly
+        results.append(FoldResult(
+            fold=number, num_train=result.num_train, num_test=result.num_test, successes=successes,
+            accuracy=successes / result.num_test, interval=wilson_interval(successes, result.num_test),
+            test_loss=result.epochs[-1]["test_loss"] if result.epochs else result.baselines["untrained"]["test_loss"],
+            baselines={name: row["test_accuracy"] for name, row in result.baselines.items()},
+            sample_ids=list(test.sample_ids), object_ids=list(dict.fromkeys(object_ids[i] for i in test_idx)),
+            seconds=result.seconds))
+    mean, half, _ = mean_interval([r.accuracy for r in results])
+    pooled = sum(r.successes for r in results)
+    config = {**settings.to_run_config(), "central-folds": folds, "central-fold-by": fold_by,
+              **{f"central-{k.replace('_', '-')}": v for k, v in dataclasses.asdict(schedule).items()}}
+    validation = CrossValidation(
+        config=json.loads(json.dumps(config)), fold_by=fold_by, num_images=len(images),
+        num_objects=len(set(object_ids)), folds=results, mean_accuracy=mean, mean_half_width=half,
+        pooled_successes=pooled, pooled_count=len(images), pooled_interval=wilson_interval(pooled, len(images)),
+        seconds=time.perf_counter() - started)
+    if out is not None:
+        _write_folds(Path(out), validation)
+    return validation
+
+
+#: Columns of ``folds.csv``: one row per fold, then a ``pooled`` row.
+FOLD_CSV_COLUMNS = ("fold", "train_images", "test_images", "successes", "accuracy", "ci95_low", "ci95_high",
+                    "objects", "fixed_grasp_accuracy", "untrained_accuracy")
+
+
+def _write_folds(folder: Path, validation: CrossValidation) -> None:
+    """``folds.json`` (everything) and ``folds.csv`` (the per-fold table and the pooled row)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    summary, table = folder / "folds.json", folder / "folds.csv"
+    validation.summary, validation.table = str(summary), str(table)
+    with table.open("w", newline="") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(FOLD_CSV_COLUMNS)
+        for r in validation.folds:
+            writer.writerow([r.fold, r.num_train, r.num_test, r.successes, r.accuracy, *r.interval,
+                             " ".join(r.object_ids), r.baselines["fixed_grasp"], r.baselines["untrained"]])
+        pooled = validation.pooled_successes / validation.pooled_count
+        writer.writerow(["pooled", "", validation.pooled_count, validation.pooled_successes, pooled,
+                         *validation.pooled_interval, "", "", ""])
+    summary.write_text(json.dumps(dataclasses.asdict(validation), indent=2) + "\n")
+    log(logging.INFO, "saved %s and %s", summary, table)
+
+
+def _print_folds(validation: CrossValidation, settings: RunSettings, epochs: int) -> None:
+    """Each fold's accuracy with its Wilson interval, the mean over folds and the pooled share."""
+    count = len(validation.folds)
+    print(f"{count}-fold cross-validation by {validation.fold_by} of {validation.num_images} {settings.dataset} "
+          f"images ({validation.num_objects} objects), model {settings.model}, {epochs} epochs per fold")
+    print(f"{'fold':>4}  {'train':>5}  {'test':>4}  {'objects':>7}  accuracy (95% Wilson interval)")
+    for r in validation.folds:
+        print(f"{r.fold:>4}  {r.num_train:>5}  {r.num_test:>4}  {len(r.object_ids):>7}  "
+              f"{describe_share(r.successes, r.num_test)}")
+    if count > 1:
+        print(f"mean over {count} folds: {validation.mean_accuracy:.1%} ± {100 * validation.mean_half_width:.1f} "
+              f"points (95% t interval, {count - 1} degree{'s' if count > 2 else ''} of freedom)")
+    print(f"pooled, every image scored once: {describe_share(validation.pooled_successes, validation.pooled_count)}")
+    fixed = sum(round(r.baselines["fixed_grasp"] * r.num_test) for r in validation.folds)
+    print(f"baseline fixed grasp, pooled: {describe_share(fixed, validation.pooled_count)}")
+    print(f"in {validation.seconds:.0f} s")
+    if validation.summary:
+        print(f"summary {validation.summary}, table {validation.table}")
+
+
 #: Run-config keys the command offers as flags (the rest via --run-config).
 SETTING_FLAGS = ("dataset", "data-dir", "categories", "synthetic-version", "model", "image-size", "crop-size",
                  "batch-size", "lr", "optimizer", "momentum", "standardise-input", "seed", "split", "test-fraction",
-                 "augment", "augment-mirror")
+                 "augment", "augment-mirror", "initial-model")
+
+
+def _fold_count(text: str) -> int:
+    """``--folds``: an integer of at least 2."""
+    try:
+        folds = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if folds < 2:
+        raise argparse.ArgumentTypeError(f"cross-validation needs at least 2 folds, got {folds}")
+    return folds
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -252,7 +478,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None,
                         help="torch threads (default: MTF_GRASP_THREADS or all cores)")
     parser.add_argument("--out", type=Path, default=Path("outputs/central"),
-                        help="folder for model.pt and history.json")
+                        help="folder for model.pt and history.json (with --folds: folds.json and folds.csv)")
+    parser.add_argument("--folds", type=_fold_count, default=None, metavar="K",
+                        help="K-fold cross-validation instead of one split: K models, each scored on its fold")
+    parser.add_argument("--fold-by", choices=FOLD_BY, default="image",
+                        help="with --folds: shuffle images with the seed (image), or keep every view of an object "
+                             "in one fold (object; objects from Cornell's z.txt: --categories or data-dir)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -262,16 +493,24 @@ def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args, SETTING_FLAGS)
     schedule = CentralSchedule(epochs=args.epochs, lr_schedule=args.lr_schedule,
                                zoom=None if args.zoom is None else (args.zoom[0], args.zoom[1]))
+    if args.folds is not None:
+        _print_folds(cross_validate(settings, args.folds, args.fold_by, schedule, out=args.out), settings,
+                     schedule.epochs)
+        return 0
     result = train_central(settings, schedule, out=args.out)
     baselines = result.baselines
     print(f"{result.num_train} train / {result.num_test} test images, model {settings.model}")
-    print(f"baseline untrained model : accuracy {baselines['untrained']['test_accuracy']:.1%}")
+    if result.initial_model is not None:
+        print(f"started from {result.initial_model['path']} (sha256 {result.initial_model['sha256'][:12]})")
+    start = "initial model   " if result.initial_model is not None else "untrained model "
+    print(f"baseline {start}: accuracy {baselines['untrained']['test_accuracy']:.1%}")
     print(f"baseline fixed grasp     : accuracy {baselines['fixed_grasp']['test_accuracy']:.1%}")
     print(f"{'epoch':>5}  {'train loss':>10}  {'test loss':>9}  {'accuracy':>8}  {'seconds':>7}")
     for row in result.epochs:
         print(f"{row['epoch']:>5}  {row['train_loss']:>10.4f}  {row['test_loss']:>9.4f}  "
               f"{row['test_accuracy']:>8.1%}  {row['seconds']:>7.1f}")
-    print(f"final test accuracy {result.final_accuracy:.1%} in {result.seconds:.0f} s")
+    successes = round(result.final_accuracy * result.num_test)
+    print(f"final test accuracy {describe_share(successes, result.num_test)} in {result.seconds:.0f} s")
     if result.checkpoint:
         print(f"checkpoint {result.checkpoint}, history {result.history}")
     return 0

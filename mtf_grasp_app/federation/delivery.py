@@ -5,8 +5,10 @@ be used for inference." After the last round (and the final evaluation) the Serv
 :data:`FINAL_MODEL` message per robot of the run, carrying the final global model, the run's
 folder name and a digest of the weights. Each robot writes the model in the project's one model
 format (:func:`mtf_grasp_app.grasp.checkpoint.save_model`, the file ``mtf-grasp predict
---checkpoint`` reads), reads it back, and answers with its path and the digest of what it read.
-A robot counts as delivered only when that digest is the server's.
+--checkpoint`` reads) with the run config as this robot trained with it (its node config's
+``data-dir``, ``dataset`` and ``categories`` where it names its own folder), reads it back, and
+answers with its path and the digest of what it read. A robot counts as delivered only when that
+digest is the server's.
 
 Where a robot writes it (:func:`delivered_model_path`):
 
@@ -37,8 +39,9 @@ from pathlib import Path
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.common import log
 
+from mtf_grasp_app.federation.arrays import torch_state_dict
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model, load_torch_file, save_model
-from mtf_grasp_app.settings import RunSettings
+from mtf_grasp_app.settings import RunSettings, load_settings, settings_from_model
 from strategies.nodes import send_and_receive
 from strategies.protocol import ARRAYS_KEY, CONFIG_KEY, METRICS_KEY, SERVER_ROUND
 from strategies.ranking import natural_key
@@ -87,7 +90,7 @@ def deliver_final_model(grid, keys: Mapping[int, str], arrays: ArrayRecord, run_
         ``delivery-seconds``; keys in robot order.
     """
     started = time.monotonic()
-    digest = state_dict_digest(arrays.to_torch_state_dict())
+    digest = state_dict_digest(torch_state_dict(arrays))
     config = ConfigRecord({RUN_NAME: run_name, DIGEST: digest, SERVER_ROUND: settings.num_server_rounds})
     messages = [Message(RecordDict({ARRAYS_KEY: arrays, CONFIG_KEY: config}), dst_node_id=node_id,
                         message_type=FINAL_MODEL) for node_id in keys]
@@ -153,19 +156,18 @@ def delivered_model_path(settings: RunSettings, node_config: Mapping[str, object
     return Path(settings.output_dir).expanduser() / run_name / "robots" / _robot_key(node_config, node_id) / MODEL_FILE
 
 
-def _input_crop_size(settings: RunSettings, node_config: Mapping[str, object]) -> int | None:
-    """The crop this robot's own images are cut with: None for Jacquard (whole images resized).
+def _robot_settings(settings: RunSettings, node_config: Mapping[str, object]) -> RunSettings:
+    """The run's settings with this robot's own data where its node config names a folder.
 
-    The rule of :func:`mtf_grasp_app.data.loading.load_grasp_data`, for the robot's dataset (its
-    node config may name one), since ``predict`` on this robot reads this robot's camera images.
+    The rule of :func:`mtf_grasp_app.federation.robot.load_robot_data`: a node config ``data-dir``
+    brings its ``dataset`` and ``categories`` (else the run's). The model file records these, so its
+    input crop is this robot's (None for Jacquard's whole images), since ``predict`` on this robot
+    reads this robot's camera images, and ``evaluate`` rebuilds this robot's held-out split.
     """
-    dataset = str(node_config.get("dataset", settings.dataset)) if "data-dir" in node_config else settings.dataset
-    return None if dataset == "jacquard" else settings.crop_size
-
-
-def _builtin_version(settings: RunSettings, node_config: Mapping[str, object]) -> int | None:
-    """The built-in set's generator version where this robot reads it; None for its own ``data-dir``."""
-    return None if "data-dir" in node_config else settings.data.builtin_version
+    if "data-dir" not in node_config:
+        return settings
+    own = {key: str(node_config[key]) for key in ("data-dir", "dataset", "categories") if key in node_config}
+    return load_settings({**settings.to_run_config(), **own}, check_paths=False)
 
 
 def receive_final_model(message: Message, settings: RunSettings, node_config: Mapping[str, object],
@@ -184,13 +186,13 @@ def receive_final_model(message: Message, settings: RunSettings, node_config: Ma
     config = message.content.config_records.get(CONFIG_KEY, ConfigRecord())
     run_name = str(config.get(RUN_NAME, ""))
     path = delivered_model_path(settings, node_config, node_id, run_name)
-    state_dict = message.content[ARRAYS_KEY].to_torch_state_dict()
-    save_model(path, settings.model, state_dict, settings.image_size, _input_crop_size(settings, node_config),
-               standardise_input=settings.standardise_input,
-               dataset=settings.dataset, synthetic_version=_builtin_version(settings, node_config),
-               strategy=settings.strategy, rounds=settings.num_server_rounds,
-               seed=settings.seed, run=run_name, robot=_robot_key(node_config, node_id))
-    load_model(path)  # what `mtf-grasp predict --checkpoint` does first: it must rebuild the network
+    state_dict = torch_state_dict(message.content[ARRAYS_KEY])
+    trained = _robot_settings(settings, node_config)
+    save_model(path, state_dict, trained.to_run_config(), input_crop_size=trained.data.input_crop_size,
+               run=run_name, robot=_robot_key(node_config, node_id))
+    _, meta = load_model(path)  # what `mtf-grasp predict --checkpoint` does first: it must rebuild the network
+    if settings_from_model(meta) != trained:  # what `mtf-grasp evaluate` reads back
+        raise ValueError(f"{path}: the run config read back is not the one written")
     saved = state_dict_digest(load_torch_file(path, "model file")["state_dict"])
     log(logging.INFO, "Final model saved to %s", path)
     return RecordDict({

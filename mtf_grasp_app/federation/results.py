@@ -3,16 +3,18 @@
 ``output-dir/<run name>/`` holds
 
 * ``results.json`` — rewritten (atomically) after every round, so an interrupted run keeps every
-  finished round: ``config`` (the fused run config), ``status``, ``ranking``, ``initial``,
+  finished round: ``config`` (the fused run config), ``initial-model`` (``path`` and ``sha256`` of the
+  model file the run started from, run config ``initial-model``; None from scratch), ``status``, ``ranking``,
+  ``initial`` (the starting model's evaluation),
   ``rounds`` (``round``, ``accuracy``, ``loss``, ``seconds``, ``bytes`` {``logical``,
   ``physical``}, ``updates``, ``failures``, ``groups``, ``timeline``: one row per training job with
   ``partition-id``, ``phase``, ``worker``, ``start``, ``end``, ``seconds``), ``final`` (``accuracy``, ``loss``,
-  ``per-robot-accuracy``), ``model-bytes`` (|θ|) and ``model-parameters``;
+  ``test-images`` where the server evaluates, ``per-robot-accuracy``), ``model-bytes`` (|θ|) and ``model-parameters``;
 * ``checkpoint.pt`` — the global model after the last finished round with the strategy's state
   (ranking) and the results so far; ``resume-from`` continues from it. It holds only tensors and
   plain values (the results as a JSON string), so it loads with ``weights_only=True``;
 * ``model.pt`` — the final global model in the one model-file format of
-  :mod:`mtf_grasp_app.grasp.checkpoint`, loadable by ``mtf-grasp predict``.
+  :mod:`mtf_grasp_app.grasp.checkpoint` (with the run config whole), loadable by ``mtf-grasp predict``.
 
 No other state is needed to resume: every random draw of training derives from
 (``seed``, round, robot, phase) (see :func:`mtf_grasp_app.federation.robot.derive_seed`).
@@ -42,9 +44,11 @@ from typing import Any
 from flwr.app import ArrayRecord
 from flwr.common import log
 
+from mtf_grasp_app.federation.arrays import torch_state_dict
+from mtf_grasp_app.federation.initial_model import model_file_fields
 from mtf_grasp_app.federation.processes import pid_alive
 from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, atomic_write, load_torch_file, save_model, save_torch_file
-from mtf_grasp_app.settings import UNRECORDED_VALUES, ConfigError, RunSettings
+from mtf_grasp_app.settings import ConfigError, RunSettings, recorded_settings
 
 __all__ = ["LOCK_FILE", "RESUMABLE_KEYS", "RunFolderBusy", "RunFolderLock", "RunRecorder", "check_resume_config",
            "claim_run_folder", "clear_stale_lock", "load_checkpoint", "mark_unfinished", "run_directory"]
@@ -99,11 +103,13 @@ def _skew(settings: RunSettings) -> str:
 class RunRecorder:
     """Collects a run's figures and writes them as they come."""
 
-    def __init__(self, run_dir: Path, settings: RunSettings, model_bytes: int, model_parameters: int) -> None:
+    def __init__(self, run_dir: Path, settings: RunSettings, model_bytes: int, model_parameters: int,
+                 initial_model: Mapping[str, str] | None = None) -> None:
         self.run_dir = run_dir
         self.settings = settings
         self.data: dict[str, Any] = {
             "config": settings.to_run_config(),
+            "initial-model": None if initial_model is None else dict(initial_model),
             "status": "running",
             "ranking": [],
             "initial": None,
@@ -120,7 +126,7 @@ class RunRecorder:
 
     def restore(self, previous: dict[str, Any]) -> None:
         """Carry over the finished rounds of an interrupted run."""
-        for key in ("ranking", "initial", "rounds"):
+        for key in ("initial-model", "ranking", "initial", "rounds"):
             self.data[key] = previous.get(key, self.data[key])
         self.data["resumed-after-round"] = previous["rounds"][-1]["round"] if previous.get("rounds") else 0
 
@@ -150,22 +156,17 @@ class RunRecorder:
         payload = {
             "version": CHECKPOINT_VERSION,
             "round": int(server_round),
-            "state_dict": arrays.to_torch_state_dict(),
+            "state_dict": torch_state_dict(arrays),
             # a JSON string, not the dict: a weights-only load accepts it whatever values it holds
             "results": json.dumps(self.data),
         }
         return save_torch_file(self.run_dir / CHECKPOINT_FILE, payload)
 
     def save_model(self, arrays: ArrayRecord) -> Path:
-        """Write the final global model, loadable by ``mtf-grasp predict``."""
-        settings = self.settings
-        return save_model(
-            self.run_dir / MODEL_FILE, settings.model, arrays.to_torch_state_dict(), settings.image_size,
-            settings.data.input_crop_size, standardise_input=settings.standardise_input,
-            dataset=settings.dataset, synthetic_version=settings.data.builtin_version, strategy=settings.strategy,
-            rounds=settings.num_server_rounds, split=settings.data.split,
-            test_fraction=settings.data.test_fraction, seed=settings.seed,
-        )
+        """Write the final global model with the run config, loadable by ``mtf-grasp predict``."""
+        return save_model(self.run_dir / MODEL_FILE, torch_state_dict(arrays), self.settings.to_run_config(),
+                          input_crop_size=self.settings.data.input_crop_size,
+                          **model_file_fields(self.data.get("initial-model")))
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -223,16 +224,19 @@ def check_resume_config(checkpoint: Mapping[str, Any], settings: RunSettings) ->
         log(logging.WARNING, "resume-from %s: the checkpoint records no run config; it cannot be checked "
             "against this run's", source)
         return
-    # a key the stored config lacks had its default of then; the built-in set's labels matter only where the
-    # run reads the built-in set
-    defaults = {**RunSettings().to_run_config(), **UNRECORDED_VALUES}
+    # a key the stored config lacks had its value of then (recorded_settings); the built-in set's labels matter
+    # only where the run reads the built-in set
+    try:
+        trained = recorded_settings(stored).to_run_config()
+    except ConfigError as error:
+        raise ConfigError("resume-from", f"{source}: its recorded {error}") from None
     current = settings.to_run_config()
     if settings.data.builtin_version is None:
         del current["synthetic-version"]
     differing = [
-        f"{key} (checkpoint {stored.get(key, defaults[key])!r}, now {value!r})"
+        f"{key} (checkpoint {trained[key]!r}, now {value!r})"
         for key, value in current.items()
-        if key not in RESUMABLE_KEYS and stored.get(key, defaults[key]) != value
+        if key not in RESUMABLE_KEYS and trained[key] != value
     ]
     if differing:
         raise ConfigError("resume-from", f"{source} was trained with another configuration: "

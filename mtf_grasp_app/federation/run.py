@@ -343,6 +343,8 @@ def final_evaluation(run: ServerRun, arrays: ArrayRecord) -> dict[str, Any]:
         "accuracy": float(evaluation["accuracy"]) if evaluation else float("nan"),
         "loss": float(evaluation["loss"]) if evaluation else float("nan"),
     }
+    if run.test_set is not None:  # how many images the accuracy rests on (the report's intervals need it)
+        final["test-images"] = len(run.test_set)
     if settings.evaluate_robots:
         per_robot = evaluate_robots(grid, run.keys, settings.phase_timeout, ConfigRecord({"model": "local"}))
         final["per-robot-accuracy"] = {

@@ -1,19 +1,28 @@
 """Model files: the one format of ``model.pt``, and safe, atomic torch file I/O.
 
-Every ``model.pt`` — from ``mtf-grasp train-central`` and from a federated run — is written by
-:func:`save_model` and read by :func:`load_model` (``mtf-grasp predict`` included). It is a dict:
+Every ``model.pt`` — from ``mtf-grasp train-central``, from a federated run and on each robot after
+delivery — is written by :func:`save_model` and read by :func:`load_model` (``mtf-grasp predict``
+included). It is a dict:
 
 * ``format``: :data:`MODEL_FORMAT`;
-* ``model``: a name of :data:`mtf_grasp_app.grasp.models.MODEL_NAMES`;
-* ``image_size``: the model input side in pixels;
+* ``config``: the run config the model was trained with, whole: every run-config key (kebab-case,
+  as in ``[tool.flwr.app.config]``) with its value. :func:`mtf_grasp_app.settings.settings_from_model`
+  turns it back into settings;
+* ``model``: a name of :data:`mtf_grasp_app.grasp.models.MODEL_NAMES` (the config's ``model``);
+* ``image_size``: the model input side in pixels (the config's ``image-size``);
 * ``crop_size``: the side in original pixels of the square the inputs were cut from, or None when
   the whole image was resized instead (Jacquard). It is the crop the model's *inputs were made
-  with*, not the configured value a reader ignored: ``predict`` must cut the same crop;
+  with*, not the configured ``crop-size`` a reader ignored: ``predict`` must cut the same crop;
 * ``standardise_input``: whether the network standardises its input channels per image
-  (:class:`mtf_grasp_app.grasp.models.common.StandardisedInput`); a file without it predates the
-  option and means False;
+  (:class:`mtf_grasp_app.grasp.models.common.StandardisedInput`; the config's ``standardise-input``);
 * ``state_dict``: the weights, CPU tensors;
-* any further metadata (``dataset``, ``epochs``, ``strategy``, ...): str, int, float, bool or None.
+* any further facts about this file that are no run-config key (``epochs`` of train-central,
+  ``test_accuracy``, the delivered ``run`` and ``robot``, ``initial_model_sha256``, ...): str, int,
+  float, bool or None.
+
+Format 1, still read, had no ``config``: a writer listed some run-config values as snake-case fields
+(``dataset``, ``synthetic_version``, ``strategy``, ``rounds``, ``split``, ``test_fraction``, ``seed``)
+beside the extra facts, and a file without ``standardise_input`` means False.
 
 Every torch file of the project is read with ``torch.load(weights_only=True)`` through
 :func:`load_torch_file`: only tensors and plain containers and values are unpickled, so a file that
@@ -32,6 +41,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from mtf_grasp_app.errors import DataError
+
 if TYPE_CHECKING:
     import torch
     from torch import nn
@@ -39,6 +50,7 @@ if TYPE_CHECKING:
 __all__ = [
     "MODEL_FILE",
     "MODEL_FORMAT",
+    "READABLE_FORMATS",
     "atomic_write",
     "load_model",
     "load_torch_file",
@@ -48,13 +60,16 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: Version of the ``model.pt`` layout described in the module docstring.
-MODEL_FORMAT = 1
+#: Version of the ``model.pt`` layout described in the module docstring (2: the run config whole).
+MODEL_FORMAT = 2
+#: Layouts :func:`load_model` reads: 1 had no ``config``.
+READABLE_FORMATS = (1, MODEL_FORMAT)
 #: File name of a run's final model inside its folder.
 MODEL_FILE = "model.pt"
 
 _REQUIRED = ("format", "model", "image_size", "crop_size", "state_dict")
 _STANDARDISE_INPUT = "standardise_input"
+_CONFIG = "config"
 _METADATA_TYPES = (str, int, float, bool, type(None))
 # What torch.load raises, besides UnpicklingError, for an empty, truncated or non-torch file
 # (EOFError for an empty one, RuntimeError for a broken zip archive, KeyError for other bytes).
@@ -129,28 +144,34 @@ def load_torch_file(path: str | Path, what: str) -> Any:
     except pickle.UnpicklingError as error:
         # a text file such as a JSON one is no pickle at all: its first byte is an unknown opcode
         if "unsupported operand" in str(error).lower():
-            raise ValueError(f"{path}: not a readable {what}, not a torch file") from None
+            raise DataError(f"{path}: not a readable {what}, not a torch file") from None
         if "weights only load failed" in str(error).lower():
             found = re.search(r"GLOBAL ([\w.]+)", str(error))
             culprit = f" ({found.group(1)})" if found else ""
-            raise ValueError(
+            raise DataError(
                 f"{path}: refused: it holds Python objects{culprit} that a safe (weights_only) load "
                 f"does not run; an mtf-grasp {what} holds only tensors and plain values"
             ) from None
-        raise ValueError(f"{path}: not a readable {what}, corrupt or not a torch file ({error})") from error
+        raise DataError(f"{path}: not a readable {what}, corrupt or not a torch file ({error})") from error
     except _UNREADABLE as error:
         reason = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise ValueError(f"{path}: not a readable {what}, truncated or not a torch file ({reason})") from error
+        raise DataError(f"{path}: not a readable {what}, truncated or not a torch file ({reason})") from error
+
+
+def _plain(name: str, values: Mapping[str, object]) -> None:
+    """Refuse a value a weights-only load could not read back (anything but str, int, float, bool, None)."""
+    odd = {k: type(v).__name__ for k, v in values.items() if not isinstance(v, _METADATA_TYPES)}
+    if odd:
+        raise ValueError(f"{name} values must be str, int, float, bool or None; got {odd}")
 
 
 def save_model(
     path: str | Path,
-    model_name: str,
     state_dict: Mapping[str, torch.Tensor],
-    image_size: int,
-    crop_size: int | None,
-    standardise_input: bool = False,
-    **metadata: str | int | float | bool | None,
+    config: Mapping[str, object],
+    *,
+    input_crop_size: int | None,
+    **extra: str | int | float | bool | None,
 ) -> Path:
     """Write a ``model.pt`` that :func:`load_model` (and ``mtf-grasp predict``) can rebuild.
 
@@ -158,18 +179,18 @@ def save_model(
     ----------
     path : str or Path
         The file, usually ``<folder>/model.pt``.
-    model_name : str
-        The network's name in :data:`mtf_grasp_app.grasp.models.MODEL_NAMES`.
     state_dict : mapping of str to torch.Tensor
-        Its weights (moved to the CPU here).
-    image_size : int
-        Model input side, pixels.
-    crop_size : int or None
-        Side of the crop the inputs were cut from, original pixels; None = whole images.
-    standardise_input : bool
-        Whether the network was built with ``standardise_input`` (it must be rebuilt the same way).
-    **metadata
-        Further fields (``dataset``, ``epochs``, ...), each a str, int, float, bool or None.
+        The weights (moved to the CPU here).
+    config : mapping
+        The run config the model was trained with, every key
+        (:meth:`mtf_grasp_app.settings.RunSettings.to_run_config`). Its ``model``, ``image-size``
+        and ``standardise-input`` say how to rebuild and feed the network.
+    input_crop_size : int or None
+        Side of the crop the inputs were cut from, original pixels; None = whole images resized
+        (:attr:`mtf_grasp_app.data.loading.DataSpec.input_crop_size`).
+    **extra
+        Facts about this file that are no run-config key (``epochs``, ``run``, ...), each a str,
+        int, float, bool or None.
 
     Returns
     -------
@@ -179,30 +200,35 @@ def save_model(
     Raises
     ------
     ValueError
-        A non-positive size, a metadata key that shadows a required field, or a metadata value
-        of another type (it could not be read back with a weights-only load).
+        A config without ``model`` or ``image-size``, a non-positive size, an extra key that
+        shadows a field of the format, or a value of another type (it could not be read back with
+        a weights-only load).
     """
-    if int(image_size) <= 0:
-        raise ValueError(f"image_size must be positive, got {image_size}")
-    if crop_size is not None and int(crop_size) <= 0:
-        raise ValueError(f"crop_size must be positive or None, got {crop_size}")
-    clashes = sorted(set(metadata) & {*_REQUIRED, _STANDARDISE_INPUT})
+    missing = [key for key in ("model", "image-size") if key not in config]
+    if missing:
+        raise ValueError(f"config lacks {', '.join(missing)}")
+    image_size = config["image-size"]
+    if not isinstance(image_size, int) or isinstance(image_size, bool) or image_size <= 0:
+        raise ValueError(f"image-size must be a positive integer, got {image_size!r}")
+    if input_crop_size is not None and int(input_crop_size) <= 0:
+        raise ValueError(f"input_crop_size must be positive or None, got {input_crop_size}")
+    clashes = sorted(set(extra) & {*_REQUIRED, _STANDARDISE_INPUT})
     if clashes:
-        raise ValueError(f"metadata may not set {', '.join(clashes)}")
-    odd = {k: type(v).__name__ for k, v in metadata.items() if not isinstance(v, _METADATA_TYPES)}
-    if odd:
-        raise ValueError(f"metadata values must be str, int, float, bool or None; got {odd}")
+        raise ValueError(f"extra fields may not set {', '.join(clashes)}")
+    _plain("config", config)
+    _plain("extra field", extra)
     payload = {
         "format": MODEL_FORMAT,
-        "model": str(model_name),
-        "image_size": int(image_size),
-        "crop_size": None if crop_size is None else int(crop_size),
-        _STANDARDISE_INPUT: bool(standardise_input),
+        _CONFIG: {str(key): value for key, value in config.items()},
+        "model": str(config["model"]),
+        "image_size": image_size,
+        "crop_size": None if input_crop_size is None else int(input_crop_size),
+        _STANDARDISE_INPUT: bool(config.get("standardise-input", False)),
         "state_dict": {key: tensor.detach().cpu() for key, tensor in state_dict.items()},
-        **metadata,
+        **extra,
     }
     save_torch_file(path, payload)
-    logger.debug("wrote %s (%s, %d px input)", path, model_name, int(image_size))
+    logger.debug("wrote %s (%s, %d px input)", path, payload["model"], image_size)
     return Path(path)
 
 
@@ -211,14 +237,17 @@ def _read_model_payload(path: Path) -> dict[str, Any]:
     missing = [k for k in _REQUIRED if k not in payload] if isinstance(payload, dict) else list(_REQUIRED)
     if missing == ["format"]:
         # model.pt of a federated run before the formats were unified: same fields, no format
-        raise ValueError(
+        raise DataError(
             f"{path}: not an mtf-grasp checkpoint (missing format): a federated model.pt from an older "
             "mtf-grasp; resume its run (resume-from = its folder) to write it anew"
         )
     if missing:
-        raise ValueError(f"{path}: not an mtf-grasp checkpoint (missing {', '.join(missing)})")
-    if payload["format"] != MODEL_FORMAT:
-        raise ValueError(f"{path}: model file format {payload['format']}, this mtf-grasp reads {MODEL_FORMAT}")
+        raise DataError(f"{path}: not an mtf-grasp checkpoint (missing {', '.join(missing)})")
+    if payload["format"] not in READABLE_FORMATS:
+        raise DataError(f"{path}: model file format {payload['format']}, this mtf-grasp reads "
+                         f"{' and '.join(map(str, READABLE_FORMATS))}")
+    if payload["format"] >= 2 and not isinstance(payload.get(_CONFIG), dict):
+        raise DataError(f"{path}: not an mtf-grasp checkpoint (format {payload['format']} without its run config)")
     return payload
 
 
@@ -233,8 +262,9 @@ def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     Returns
     -------
     tuple of nn.Module and dict
-        The model on the CPU and the file's other fields (``format``, ``model``, ``image_size``,
-        ``crop_size``, ``standardise_input`` when the file has it, and any metadata).
+        The model on the CPU and the file's other fields (``format``, ``config`` (format 2),
+        ``model``, ``image_size``, ``crop_size``, ``standardise_input`` when the file has it, and
+        the extra fields); :func:`mtf_grasp_app.settings.settings_from_model` reads them as settings.
 
     Raises
     ------
@@ -252,14 +282,14 @@ def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     payload = _read_model_payload(path)
     standardise_input = payload.get(_STANDARDISE_INPUT, False)
     if not isinstance(standardise_input, bool):
-        raise ValueError(f"{path}: {_STANDARDISE_INPUT} must be true or false, got {standardise_input!r}")
+        raise DataError(f"{path}: {_STANDARDISE_INPUT} must be true or false, got {standardise_input!r}")
     try:
         model = build_model(str(payload["model"]), standardise_input=standardise_input)
     except ValueError as error:
-        raise ValueError(f"{path}: {error}") from error
+        raise DataError(f"{path}: {error}") from error
     try:
         model.load_state_dict(payload["state_dict"])
     except RuntimeError as error:
-        raise ValueError(f"{path}: weights do not fit model {payload['model']!r}: {error}") from error
+        raise DataError(f"{path}: weights do not fit model {payload['model']!r}: {error}") from error
     model.eval()
     return model, {k: v for k, v in payload.items() if k != "state_dict"}

@@ -27,7 +27,7 @@ from mtf_grasp_app.commands.deploy_local import (
     processes_of,
     robot_node_configs,
 )
-from mtf_grasp_app.commands.flower_processes import free_port
+from mtf_grasp_app.commands.processes import free_port
 from mtf_grasp_app.grasp.checkpoint import load_model
 
 NUM_ROBOTS = 7
@@ -72,6 +72,22 @@ def _check_results(results: dict, rounds: int) -> None:
     assert results["initial"] is not None
     for entry in results["rounds"]:
         assert 0.0 <= entry["accuracy"] <= 1.0
+
+
+def _check_start(results: dict, start: Path, config: dict[str, object]) -> None:
+    """The run started from ``start``: its record, and the server's first evaluation is of that file's model."""
+    import hashlib
+
+    from mtf_grasp_app.federation.run import server_test_set
+    from mtf_grasp_app.grasp.training import evaluate
+    from mtf_grasp_app.settings import load_settings
+
+    assert results["initial-model"] == {"path": str(start.resolve()),
+                                        "sha256": hashlib.sha256(start.read_bytes()).hexdigest()}
+    model, _ = load_model(start)
+    initial = evaluate(model, server_test_set(load_settings(config, check_paths=False)))
+    assert results["initial"]["accuracy"] == initial.accuracy
+    assert results["initial"]["loss"] == pytest.approx(initial.loss, rel=1e-5)
 
 
 # ---------------------------------------------------------------- fast checks of the helpers
@@ -145,8 +161,25 @@ def robot_folders(tmp_path_factory) -> list[Path]:
             for i in range(NUM_ROBOTS)]
 
 
+def _start_file(path: Path, config: dict[str, object]) -> Path:
+    """A model file of the run's network with weights of another seed, for run config initial-model."""
+    import torch
+
+    from mtf_grasp_app.grasp.checkpoint import save_model
+    from mtf_grasp_app.grasp.models import build_model
+    from mtf_grasp_app.settings import load_settings
+
+    settings = load_settings(config, check_paths=False)
+    torch.manual_seed(11)
+    return save_model(path, build_model(settings.model).state_dict(), settings.to_run_config(),
+                      input_crop_size=settings.data.input_crop_size)
+
+
 @pytest.mark.slow
 def test_deployment_insecure_loopback_completes(tiny_synthetic, tmp_path):
+    # the ServerApp reads initial-model on its own side and starts the global model from that file
+    config = _config(tiny_synthetic, tmp_path / "out", "deploy", **{"num-server-rounds": 1})
+    start = _start_file(tmp_path / "start.pt", config)
     deployment = LocalDeployment(tmp_path / "flower", robot_node_configs(NUM_ROBOTS),
                                  startup_timeout=STARTUP_TIMEOUT)
     with deployment:
@@ -155,13 +188,13 @@ def test_deployment_insecure_loopback_completes(tiny_synthetic, tmp_path):
         assert deployment.connected_robots() == NUM_ROBOTS
         started = [p for _, p in deployment.processes.processes]
         pids = deployment.pids()
-        run_id, status = deployment.run(_config(tiny_synthetic, tmp_path / "out", "deploy", **{"num-server-rounds": 1}),
-                                        timeout=RUN_TIMEOUT)
+        run_id, status = deployment.run({**config, "initial-model": str(start)}, timeout=RUN_TIMEOUT)
         superlink_command = deployment.processes.processes[0][1].args
     assert status == "finished:completed", f"run {run_id}: see {tmp_path / 'flower'}"
     assert superlink_command[0] == "flower-superlink" and "--simulation" not in superlink_command
     results = json.loads((tmp_path / "out" / "deploy" / "results.json").read_text())
     _check_results(results, rounds=1)
+    _check_start(results, start, config)
     theta = results["model-bytes"]
     for entry in results["rounds"]:  # same messages as in simulation: 2 tiers of 7 models up and down
         assert entry["bytes"]["logical"] == 2 * NUM_ROBOTS * theta

@@ -25,8 +25,10 @@ from mtf_grasp_app.grasp.checkpoint import MODEL_FILE, load_model, save_model
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.metric import angle_difference, match_grasp, rectangle_iou
 from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.grasp.stats import describe_share, few_images_note, wilson_interval
 from mtf_grasp_app.grasp.targets import render_targets
 from mtf_grasp_app.grasp.training import evaluate
+from mtf_grasp_app.settings import RunSettings
 from tests.helpers import FixedMaps, data_spec, serve_builtin_set_from
 
 
@@ -100,6 +102,7 @@ def central_run(tiny_synthetic: Path, tmp_path_factory) -> Path:
     return run
 
 
+@pytest.mark.slow
 def test_the_held_out_accuracy_is_what_train_central_measured(central_run: Path, tiny_synthetic: Path,
                                                               tmp_path: Path, capsys):
     out = tmp_path / "eval"
@@ -110,7 +113,7 @@ def test_the_held_out_accuracy_is_what_train_central_measured(central_run: Path,
     assert summary["accuracy"] == history["final_accuracy"]
     assert summary["checkpoint"]["path"] == str(central_run / MODEL_FILE)
     assert (summary["checkpoint"]["model"], summary["checkpoint"]["image_size"]) == ("grconvnet-lite", 32)
-    assert summary["checkpoint"]["synthetic_version"] is None  # a data-dir set, not the built-in one
+    assert summary["checkpoint"]["config"]["data-dir"] == str(tiny_synthetic)  # a data-dir set, not the built-in one
     assert summary["data"]["synthetic-version"] is None
     held_out = summary["data"]["held-out"]
     assert summary["data"]["split"] == "held-out"
@@ -128,6 +131,27 @@ def test_the_held_out_accuracy_is_what_train_central_measured(central_run: Path,
     held_out = _summary(tmp_path / "seed0")["data"]["held-out"]
     assert (held_out["seed"], held_out["seed-from"], held_out["test-fraction-from"]) == (
         0, "--seed / --run-config", "the model file")
+
+
+def test_a_format_1_model_file_is_scored_on_the_held_out_split_it_records(central_run: Path, tiny_synthetic: Path,
+                                                                          tmp_path: Path):
+    # train-central's model written as train-central wrote it before the run config was stored whole
+    model, meta = load_model(central_run)
+    assert meta["config"]["seed"] == 5 and meta["config"]["test-fraction"] == 0.2
+    old = tmp_path / "old.pt"
+    torch.save({"format": 1, "model": meta["model"], "image_size": 32, "crop_size": 224, "standardise_input": False,
+                "state_dict": model.state_dict(), "dataset": "synthetic", "synthetic_version": None,
+                "split": "image-wise", "test_fraction": 0.2, "seed": 5, "epochs": 2, "test_accuracy": 0.5}, old)
+    for checkpoint, out in ((central_run, tmp_path / "new"), (old, tmp_path / "old")):
+        assert _evaluate("--checkpoint", str(checkpoint), "--data-dir", str(tiny_synthetic), "--out", str(out)) == 0
+    new_summary, old_summary = _summary(tmp_path / "new"), _summary(tmp_path / "old")
+    assert old_summary["count"] == new_summary["count"] == 6
+    assert old_summary["accuracy"] == new_summary["accuracy"]
+    assert _rows(tmp_path / "old") == _rows(tmp_path / "new")
+    held_out = old_summary["data"]["held-out"]
+    assert (held_out["split"], held_out["test-fraction"], held_out["seed"]) == ("image-wise", 0.2, 5)
+    assert {held_out[f"{key}-from"] for key in ("split", "test-fraction", "seed")} == {"the model file"}
+    assert held_out["synthetic-images-from"] == "the settings' default"  # format 1 did not record it
 
 
 def test_all_images_and_max_images(central_run: Path, tiny_synthetic: Path, tmp_path: Path):
@@ -162,7 +186,7 @@ class _LookupMaps(nn.Module):
 
 
 def test_csv_figures_are_the_metric_of_each_grasp_with_successes_and_failures(tiny_synthetic: Path, tmp_path: Path,
-                                                                           monkeypatch):
+                                                                           monkeypatch, capsys):
     # every second image is answered with its first ground-truth grasp, the others with that
     # grasp turned by 60 degrees (an angle failure) or moved off the object (an IoU failure)
     data = loading.load_data(data_spec(data_dir=tiny_synthetic, image_size=32))
@@ -178,7 +202,7 @@ def test_csv_figures_are_the_metric_of_each_grasp_with_successes_and_failures(ti
             answers[np.asarray(part.inputs[row], dtype=np.float32).tobytes()] = render_targets(truth.corners()[None],
                                                                                              32)
     lookup = _LookupMaps(answers)
-    meta = {"format": 1, "model": "lookup", "image_size": 32, "crop_size": 224, "dataset": "synthetic"}
+    meta = {"format": 1, "model": "ggcnn-lite", "image_size": 32, "crop_size": 224, "dataset": "synthetic"}
     monkeypatch.setattr("mtf_grasp_app.commands.evaluate.load_model", lambda path: (lookup, meta))
     out = tmp_path / "eval"
     assert _evaluate("--checkpoint", str(tmp_path / "any.pt"), "--data-dir", str(tiny_synthetic), "--split", "all",
@@ -197,6 +221,15 @@ def test_csv_figures_are_the_metric_of_each_grasp_with_successes_and_failures(ti
     assert sum(c["count"] for c in per_category.values()) == 28 and len(per_category) == 7
     worst = [name.split("-", 2)[2][: -len(".png")] for name in summary["files"]["overlays"]]
     assert all(by_id[sample]["success"] == "0" for sample in worst)
+    # every accuracy printed and written with its 95 % Wilson interval; 28 images are flagged as few
+    printed = capsys.readouterr().out
+    assert summary["accuracy-interval-95"] == list(wilson_interval(successes, 28))
+    assert f"grasp accuracy {describe_share(successes, 28)}, no grasp found on" in printed
+    assert summary["few-images"] == few_images_note(28) and "n=28: ±" in printed
+    for name, row in per_category.items():
+        assert row["successes"] == sum(r["success"] == "1" for r in rows if r["category"] == name)
+        assert row["interval-95"] == list(wilson_interval(row["successes"], row["count"]))
+        assert f"  {name:<20} {describe_share(row['successes'], row['count'])}\n" in printed
 
 
 def test_worst_first_puts_missing_grasps_then_low_overlaps_first():
@@ -213,24 +246,40 @@ def test_worst_first_puts_missing_grasps_then_low_overlaps_first():
 def untrained(tmp_path: Path):
     def write(crop_size: int | None) -> Path:
         torch.manual_seed(0)
-        return save_model(tmp_path / f"untrained-{crop_size}.pt", "ggcnn-lite", build_model("ggcnn-lite").state_dict(),
-                          96, crop_size, dataset="synthetic")
+        config = RunSettings(model="ggcnn-lite", image_size=96).to_run_config()
+        return save_model(tmp_path / f"untrained-{crop_size}.pt", build_model("ggcnn-lite").state_dict(), config,
+                          input_crop_size=crop_size)
     return write
 
 
+def _format_1_model_file(path: Path, **fields: Any) -> Path:
+    """A model file as every writer wrote it before the run config was stored whole (format 1)."""
+    torch.manual_seed(0)
+    torch.save({"format": 1, "model": "ggcnn-lite", "image_size": 32, "crop_size": 224, "standardise_input": False,
+                "state_dict": build_model("ggcnn-lite").state_dict(), "dataset": "synthetic", "seed": 0, **fields},
+               path)
+    return path
+
+
 @pytest.mark.parametrize(("recorded", "flag", "scored"), [
-    ({}, [], 1),                                  # a model file from before the field: the built-in set of its time
+    ({}, [], 1),                                  # a format-1 file from before the field: the built-in set of its time
     ({"synthetic_version": 2}, [], 2),            # what the model was trained on
     ({"synthetic_version": None}, [], 3),         # trained on a data-dir set: the settings' default
     ({"synthetic_version": 1}, ["--synthetic-version", "3"], 3),  # the flag wins
+    ({"config": {"synthetic-version": 2}}, [], 2),                      # the run config a model file holds
+    ({"config": {"synthetic-version": 2}}, ["--synthetic-version", "1"], 1),
 ])
 def test_the_built_in_set_is_scored_with_the_labels_the_model_was_trained_on(
         recorded: dict[str, Any], flag: list[str], scored: int, tiny_synthetic: Path, tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
     asked = serve_builtin_set_from(tiny_synthetic, monkeypatch)
-    torch.manual_seed(0)
-    checkpoint = save_model(tmp_path / "model.pt", "ggcnn-lite", build_model("ggcnn-lite").state_dict(), 32, 224,
-                            dataset="synthetic", seed=0, **recorded)
+    if "config" in recorded:
+        torch.manual_seed(0)
+        config = {**RunSettings(model="ggcnn-lite", image_size=32).to_run_config(), **recorded["config"]}
+        checkpoint = save_model(tmp_path / "model.pt", build_model("ggcnn-lite").state_dict(), config,
+                                input_crop_size=224)
+    else:
+        checkpoint = _format_1_model_file(tmp_path / "model.pt", **recorded)
     out = tmp_path / "eval"
     assert _evaluate("--checkpoint", str(checkpoint), "--run-config", "synthetic-images=28", "--max-images", "2",
                      "--worst", "0", "--out", str(out), *flag) == 0
@@ -251,7 +300,7 @@ def test_on_every_real_cornell_sample(cornell_dir: Path, untrained, tmp_path: Pa
     # a model that always answers one grasp near the crop centre: a grasp on every image, and it
     # is the grasp mtf-grasp predict finds on the same image, in the same original pixels
     fixed = FixedMaps(Grasp(50.0, 44.0, 0.4, 24.0, 12.0), 96)
-    meta = {"format": 1, "model": "fixed", "image_size": 96, "crop_size": 224, "dataset": "synthetic"}
+    meta = {"format": 1, "model": "ggcnn-lite", "image_size": 96, "crop_size": 224, "dataset": "synthetic"}
     monkeypatch.setattr("mtf_grasp_app.commands.evaluate.load_model", lambda path: (fixed, meta))
     assert _evaluate("--checkpoint", str(checkpoint), "--dataset", "cornell", "--data-dir", str(cornell_dir),
                      "--split", "all", "--out", str(out)) == 0
@@ -296,6 +345,7 @@ def federated_run(tiny_synthetic: Path, tmp_path_factory) -> Path:
     return out / "fed"
 
 
+@pytest.mark.slow
 def test_a_federated_model_on_its_own_held_out_split(federated_run: Path, tiny_synthetic: Path, tmp_path: Path):
     out = tmp_path / "eval"
     assert _evaluate("--checkpoint", str(federated_run), "--data-dir", str(tiny_synthetic), "--out", str(out)) == 0
@@ -305,34 +355,43 @@ def test_a_federated_model_on_its_own_held_out_split(federated_run: Path, tiny_s
     assert summary["data"]["held-out"]["seed"] == 3  # the run's seed, read from its model.pt
     assert {summary["data"]["held-out"][f"{key}-from"] for key in ("split", "test-fraction", "seed")} == {
         "the model file"}
-    assert summary["checkpoint"]["strategy"] == "mtf-avg"
+    assert summary["checkpoint"]["config"] == json.loads((federated_run / "results.json").read_text())["config"]
     assert_rows_follow_the_metric(_rows(out))
 
 
+def _refused(capsys, pattern: str, *args: str) -> None:
+    """``mtf-grasp evaluate args`` ends in exit status 2 and one line matching ``pattern``, no traceback."""
+    assert _evaluate(*args) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("mtf-grasp evaluate: ")
+    assert re.search(pattern, err.strip().splitlines()[-1]), err
+
+
 def test_bad_input_is_refused_naming_the_file(federated_run: Path, central_run: Path, tiny_synthetic: Path,
-                                              tmp_path: Path):
+                                              tmp_path: Path, capsys):
     out = str(tmp_path / "eval")
-    with pytest.raises(FileNotFoundError, match="model file not found: .*missing.pt"):
-        _evaluate("--checkpoint", str(tmp_path / "missing.pt"), "--out", out)
-    with pytest.raises(ValueError, match=r"checkpoint.pt: not an mtf-grasp checkpoint \(missing format"):
-        _evaluate("--checkpoint", str(federated_run / "checkpoint.pt"), "--out", out)
-    with pytest.raises(ValueError, match="results.json: not a readable model file, not a torch file"):
-        _evaluate("--checkpoint", str(federated_run / "results.json"), "--out", out)
-    with pytest.raises(ValueError, match=r"run/model.pt: the model takes 32 px inputs, but image size 96"):
-        _evaluate("--checkpoint", str(central_run), "--image-size", "96", "--out", out)
-    with pytest.raises(ValueError, match=r"run/model.pt: the model takes 32 px inputs, but image size 64"):
-        _evaluate("--checkpoint", str(central_run), "--run-config", "image-size=64", "--out", out)
-    with pytest.raises(ValueError, match=re.escape(str(tmp_path / "nowhere"))):
-        _evaluate("--checkpoint", str(central_run), "--dataset", "cornell", "--data-dir", str(tmp_path / "nowhere"),
-                  "--out", out)
-    with pytest.raises(ValueError, match="needs data-dir"):
-        _evaluate("--checkpoint", str(central_run), "--dataset", "jacquard", "--out", out)
-    with pytest.raises(ValueError, match="--max-images must be >= 1"):
-        _evaluate("--checkpoint", str(central_run), "--max-images", "0", "--out", out)
+    _refused(capsys, "model file not found: .*missing.pt",
+             "--checkpoint", str(tmp_path / "missing.pt"), "--out", out)
+    _refused(capsys, r"checkpoint.pt: not an mtf-grasp checkpoint \(missing format",
+             "--checkpoint", str(federated_run / "checkpoint.pt"), "--out", out)
+    _refused(capsys, "results.json: not a readable model file, not a torch file",
+             "--checkpoint", str(federated_run / "results.json"), "--out", out)
+    _refused(capsys, r"run/model.pt: the model takes 32 px inputs, but image size 96",
+             "--checkpoint", str(central_run), "--image-size", "96", "--out", out)
+    _refused(capsys, r"run/model.pt: the model takes 32 px inputs, but image size 64",
+             "--checkpoint", str(central_run), "--run-config", "image-size=64", "--out", out)
+    _refused(capsys, re.escape(str(tmp_path / "nowhere")),
+             "--checkpoint", str(central_run), "--dataset", "cornell", "--data-dir", str(tmp_path / "nowhere"),
+             "--out", out)
+    _refused(capsys, "needs data-dir",
+             "--checkpoint", str(central_run), "--dataset", "jacquard", "--out", out)
+    _refused(capsys, "--max-images must be >= 1",
+             "--checkpoint", str(central_run), "--max-images", "0", "--out", out)
     # a model file whose recorded held-out split is not one: refused naming the file and the key
     model, meta = load_model(central_run)
-    odd = save_model(tmp_path / "odd.pt", meta["model"], model.state_dict(), meta["image_size"], meta["crop_size"],
-                     split="sideways", test_fraction=0.2, seed=5)
-    with pytest.raises(ValueError, match=r"odd.pt: its recorded run config 'split'"):
-        _evaluate("--checkpoint", str(odd), "--data-dir", str(tiny_synthetic), "--out", out)
+    odd = save_model(tmp_path / "odd.pt", model.state_dict(), {**meta["config"], "split": "sideways"},
+                     input_crop_size=meta["crop_size"])
+    _refused(capsys, r"odd.pt: its recorded run config 'split'",
+             "--checkpoint", str(odd), "--data-dir", str(tiny_synthetic), "--out", out)
     assert not (tmp_path / "eval").exists()  # nothing written on refusal

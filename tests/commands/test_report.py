@@ -171,6 +171,7 @@ def test_table_iv_and_topj(runs_dir):
     assert topj[2:] == ["| 1 | 55.0 (n=1) | — |", "| 3 | — | 65.0 (n=1) |"]
 
 
+@pytest.mark.slow
 def test_csv_has_every_run(runs_dir, tmp_path):
     written = write_report(runs_dir, tmp_path / "rep", partition_plot=False)
     with written["csv"].open() as handle:
@@ -188,6 +189,7 @@ def test_csv_has_every_run(runs_dir, tmp_path):
     assert by_cell["a0-fedavg-s0"]["alpha"] == "0.0" and by_cell["a0-fedavg-s0"]["beta"] == ""
 
 
+@pytest.mark.slow
 def test_report_markdown_and_plots(runs_dir, tmp_path):
     written = write_report(runs_dir, tmp_path / "rep", partition_plot=False)
     text = written["report"].read_text()

@@ -14,19 +14,24 @@ from pathlib import Path
 
 import pytest
 import torch
-from flwr.app import ConfigRecord, Context, Message, RecordDict
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, RecordDict
 
 from mtf_grasp_app.client_app import app as client_app
 from mtf_grasp_app.federation.delivery import (
     DELIVERY_KEY,
     DIGEST,
     FINAL_MODEL,
+    PATH,
+    RUN_NAME,
     delivered_model_path,
+    receive_final_model,
     state_dict_digest,
 )
 from mtf_grasp_app.grasp.checkpoint import load_model, load_torch_file
-from mtf_grasp_app.settings import load_settings
+from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.settings import load_settings, settings_from_model
 from strategies import LocalGrid
+from strategies.protocol import ARRAYS_KEY, CONFIG_KEY
 from tests.commands.test_predict import _predict_on_a_synthetic_view
 from tests.federation.test_reliability import node_configs, node_of, results, run_config, serve
 
@@ -48,6 +53,7 @@ def _server_digest(config: dict[str, object]) -> str:
     return state_dict_digest(load_torch_file(path, "model file")["state_dict"])
 
 
+@pytest.mark.slow
 def test_every_robot_holds_the_final_model_and_predict_runs_from_one(tiny_synthetic, tmp_path, capsys):
     config = _config(tiny_synthetic, tmp_path, "seven")
     grid = serve(config, LocalGrid(client_app, node_configs(SEVEN), config))
@@ -72,6 +78,7 @@ def test_every_robot_holds_the_final_model_and_predict_runs_from_one(tiny_synthe
     assert "model input 32 px, model grconvnet-lite" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_model_dir_of_the_node_config_is_where_a_robot_keeps_it(tiny_synthetic, tmp_path):
     config = _config(tiny_synthetic, tmp_path / "out", "own-disk")
     nodes = {node: {**c, "model-dir": str(tmp_path / f"disk-{c['partition-id']}" / "models")}
@@ -97,6 +104,7 @@ class _SilentOnDelivery(LocalGrid):
         return super().push_messages(messages)
 
 
+@pytest.mark.slow
 def test_robots_that_fail_the_delivery_are_recorded_and_the_run_completes(tiny_synthetic, tmp_path):
     # robot 1: its model-dir is a file (cannot be written); robot 2: an injected error; robot 5:
     # silent past phase-timeout
@@ -118,6 +126,7 @@ def test_robots_that_fail_the_delivery_are_recorded_and_the_run_completes(tiny_s
     assert (tmp_path / "partial" / "model.pt").is_file()  # the server's copy is there whatever happened
 
 
+@pytest.mark.slow
 def test_a_saved_model_that_is_not_the_one_sent_is_not_counted(tiny_synthetic, tmp_path):
     def tampering_app(message: Message, context: Context) -> Message:
         reply = client_app(message, context)
@@ -154,3 +163,30 @@ def test_digest_ignores_key_order_and_sees_every_byte():
     assert state_dict_digest(changed) != state_dict_digest(a)
     reshaped = {**a, "w": a["w"].reshape(3, 2)}
     assert state_dict_digest(reshaped) != state_dict_digest(a)
+
+
+def _receive(settings, node_config: dict[str, object], run_name: str = "run-1") -> tuple[Path, dict[str, object]]:
+    """A robot's side of one delivery, without Flower: the file it writes and that file's fields."""
+    arrays = ArrayRecord(build_model(settings.model).state_dict())
+    LocalGrid(client_app, {})  # a message is built with the task identity a ServerApp has
+    message = Message(RecordDict({ARRAYS_KEY: arrays, CONFIG_KEY: ConfigRecord({RUN_NAME: run_name})}),
+                      dst_node_id=7, message_type=FINAL_MODEL)
+    receipt = receive_final_model(message, settings, node_config, 7).config_records[DELIVERY_KEY]
+    return Path(str(receipt[PATH])), load_model(str(receipt[PATH]))[1]
+
+
+def test_a_delivered_model_records_the_run_config_as_the_robot_trained_with_it(tmp_path):
+    settings = load_settings({"output-dir": str(tmp_path), "image-size": 32, "seed": 4, "test-fraction": 0.2,
+                              "split": "object-wise"}, check_paths=False)
+    # a robot of a partitioned dataset: the run's settings, its split and test fraction included
+    _, meta = _receive(settings, {"partition-id": 2, "num-partitions": 7})
+    assert meta["config"] == settings.to_run_config() and settings_from_model(meta) == settings
+    assert (meta["crop_size"], meta["run"], meta["robot"]) == (224, "run-1", "2")
+    # a robot with its own Jacquard folder: its data in the record, and Jacquard's whole images (no crop)
+    own = {"data-dir": str(tmp_path / "robot-data"), "dataset": "jacquard", "model-dir": str(tmp_path / "disk")}
+    path, meta = _receive(settings, own)
+    assert path == (tmp_path / "disk" / "run-1" / "model.pt").resolve()
+    trained = settings_from_model(meta)
+    assert (trained.dataset, trained.data_dir, trained.data.input_crop_size) == (
+        "jacquard", str(tmp_path / "robot-data"), None)
+    assert meta["crop_size"] is None and trained.replace(dataset="synthetic", data_dir="") == settings

@@ -1,4 +1,4 @@
-"""The file system is checked, not trusted (issue 12, item 3).
+"""The file system is checked, not trusted.
 
 A run name cannot leave ``output-dir``; a resume cannot change what the checkpoint trained; a run
 folder is held by one ServerApp at a time (a stale lock of a dead process is taken over); a new
@@ -58,6 +58,7 @@ def test_a_run_name_that_leaves_output_dir_is_refused_before_anything_is_written
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_a_rerun_with_the_same_run_name_stops_naming_the_folder(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "once", **ONE_ROUND)
     serve(config)
@@ -77,6 +78,7 @@ def test_a_rerun_with_the_same_run_name_stops_naming_the_folder(tiny_synthetic, 
     assert not (folder / LOCK_FILE).exists()
 
 
+@pytest.mark.slow
 def test_a_folder_without_results_may_be_used(tiny_synthetic, tmp_path):
     # mtf-grasp experiments makes the cell folder (with Flower's logs) before the run
     (tmp_path / "cell" / "flower").mkdir(parents=True)
@@ -123,6 +125,7 @@ def _dead_pid() -> int:
     return process.pid
 
 
+@pytest.mark.slow
 def test_a_stale_lock_of_a_dead_process_is_taken_over_with_a_warning(tiny_synthetic, tmp_path, caplog):
     folder = tmp_path / "stale"
     folder.mkdir()
@@ -154,6 +157,7 @@ def one_round_checkpoint(tiny_synthetic, tmp_path_factory) -> tuple[dict, Path]:
     return config, out / "part" / "checkpoint.pt"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "changes, named",
     [
@@ -202,6 +206,7 @@ def test_a_resume_may_change_timeouts_rounds_and_where_results_go(one_round_chec
     assert json.loads((checkpoint.parent / "results.json").read_text())["status"] == "completed"
 
 
+@pytest.mark.slow
 def test_a_resume_with_fewer_rounds_than_the_checkpoint_is_refused(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "two", **{"num-server-rounds": 2})
     serve(config)
@@ -235,6 +240,7 @@ class InterruptedGrid(LocalGrid):
         return super().push_messages(messages)
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_says_interrupted_and_keeps_its_finished_rounds(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "cut", **{"num-server-rounds": 3})
     with pytest.raises(KeyboardInterrupt):

@@ -23,6 +23,7 @@ import torch
 from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
 
 from mtf_grasp_app.client_app import app as client_app
+from mtf_grasp_app.data.loading import load_data
 from mtf_grasp_app.federation.robot import new_model
 from mtf_grasp_app.server_app import app as server_app
 from mtf_grasp_app.settings import load_settings
@@ -121,6 +122,7 @@ class SilentGrid(LocalGrid):
 
 
 # ---------------------------------------------------------------------------- robot faults
+@pytest.mark.slow
 def test_low_level_robot_error_is_left_out_and_recorded(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "low-error", **{"inject-fault": "3:1:error"})
     serve(config)
@@ -142,6 +144,7 @@ def test_low_level_robot_error_is_left_out_and_recorded(tiny_synthetic, tmp_path
     assert group_of(second, "0")["num-examples"] == samples[0] + samples[3]
 
 
+@pytest.mark.slow
 def test_top_level_error_group_trains_from_global_model_on_the_server(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "top-error", **{"inject-fault": "1:1:error:train.top"})
     grid = serve(config)
@@ -166,6 +169,7 @@ def test_top_level_error_group_trains_from_global_model_on_the_server(tiny_synth
         ("0", ["3"], "top-level robot"), ("1", ["2"], "top-level robot")]
 
 
+@pytest.mark.slow
 def test_nan_reply_is_rejected_not_aggregated(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "nan", **{"inject-fault": "2:1:nan"})
     serve(config)
@@ -175,6 +179,8 @@ def test_nan_reply_is_rejected_not_aggregated(tiny_synthetic, tmp_path):
     assert first["updates"] == N - 1 and second["updates"] == N
     assert all(torch.isfinite(t).all() for t in final_model(config).values() if t.is_floating_point())
     assert np.isfinite(first["loss"]) and np.isfinite(res["final"]["loss"])
+    # the server scored the final model on the whole held-out split, and says on how many images
+    assert res["final"]["test-images"] == len(load_data(load_settings(config).data).test) == 3
 
 
 def test_nan_from_a_relay_falls_back_to_server_aggregation(tiny_synthetic, tmp_path):
@@ -201,6 +207,7 @@ def test_group_without_any_reply_is_skipped(tiny_synthetic, tmp_path):
     assert group_of(first, "0")["skipped"] is False and first["updates"] == 2
 
 
+@pytest.mark.slow
 def test_silent_robot_times_out_and_comes_back(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "silent", **{"phase-timeout": 1.0})
     serve(config, SilentGrid(config, {3: 1}))  # robot 3 ignores its round-1 training message
@@ -210,6 +217,7 @@ def test_silent_robot_times_out_and_comes_back(tiny_synthetic, tmp_path):
     assert second["failures"] == {} and second["updates"] == N
 
 
+@pytest.mark.slow
 def test_round_short_of_min_updates_is_retried(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "retry", **{"phase-timeout": 1.0, "min-updates": N,
                                                               "num-server-rounds": 1})
@@ -219,6 +227,7 @@ def test_round_short_of_min_updates_is_retried(tiny_synthetic, tmp_path):
     assert first["failed-attempts"] == [{"updates": N - 1, "failures": {"2": "no reply within 1s"}}]
 
 
+@pytest.mark.slow
 def test_round_that_stays_short_stops_the_run_and_keeps_finished_rounds(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "short", **{"min-updates": N, "inject-fault": "3:2:error"})
     with pytest.raises(NotEnoughUpdates, match="round 2: fewer than min-updates=4 usable updates after 2 attempts"):
@@ -245,6 +254,7 @@ def test_fewer_robots_than_min_robots_is_a_clear_stop(tiny_synthetic, tmp_path):
     assert grid.delivered == []  # no robot was asked anything
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["fedavg", "fednova"])
 def test_vanilla_strategies_screen_and_record_failures(tiny_synthetic, tmp_path, strategy):
     config = run_config(tiny_synthetic, tmp_path, strategy, strategy=strategy, **{
@@ -382,7 +392,7 @@ def test_simulation_with_several_faults_finishes_and_records_each(tiny_synthetic
     errors in ``train.top`` (its group trains from the global model, aggregated on the server),
     low-level robot 2 sleeps 12 s, past an 8 s phase-timeout.
     """
-    from mtf_grasp_app.commands.flower_processes import simulate
+    from mtf_grasp_app.commands.simulate import simulate
     from mtf_grasp_app.grasp.models import build_model
     from mtf_grasp_app.settings import RunSettings
 
@@ -412,6 +422,7 @@ def test_simulation_with_several_faults_finishes_and_records_each(tiny_synthetic
     assert np.isfinite(res["final"]["loss"])
 
 
+@pytest.mark.slow
 def test_server_without_data_evaluates_on_the_robots(tiny_synthetic, tmp_path):
     # Deployment: the robots read their own folders (node config data-dir); the server names no
     # dataset that exists on it and asks the robots to evaluate each round's global model.

@@ -46,6 +46,7 @@ def run(config: dict[str, Any], first_id: int) -> LocalGrid:
     return serve(config, LocalGrid(client_app, node_configs(first_id=first_id, step=7), config))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["mtf-avg", "mtf-nova", "fedavg", "fednova"])
 def test_interrupted_then_resumed_run_equals_uninterrupted_run(tiny_synthetic, tmp_path, strategy):
     common = {"strategy": strategy, "evaluate-robots": True, "num-server-rounds": ROUNDS}
@@ -73,6 +74,7 @@ def test_interrupted_then_resumed_run_equals_uninterrupted_run(tiny_synthetic, t
         assert torch.equal(tensor, model_resumed[key]), key
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["mtf-avg", "mtf-nova", "fedavg", "fednova"])
 def test_same_seed_gives_identical_results(tiny_synthetic, tmp_path, strategy):
     first = run_config(tiny_synthetic, tmp_path, "first", strategy=strategy, **{"num-server-rounds": 2})
@@ -90,6 +92,7 @@ def test_same_seed_gives_identical_results(tiny_synthetic, tmp_path, strategy):
     assert not all(torch.equal(a[key], c[key]) for key in a)
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_only_evaluates(tiny_synthetic, tmp_path):
     config = run_config(tiny_synthetic, tmp_path, "done", **{"num-server-rounds": 1})
     run(config, first_id=100)

@@ -12,6 +12,7 @@ import torch
 
 from mtf_grasp_app.grasp.checkpoint import (
     MODEL_FORMAT,
+    READABLE_FORMATS,
     atomic_write,
     load_model,
     load_torch_file,
@@ -32,16 +33,22 @@ class _WritesAMarker:
         return (open, (str(self.marker), "w"))
 
 
-def _ggcnn_file(path: Path, **metadata) -> tuple[Path, dict[str, torch.Tensor]]:
+def _config(model: str, image_size: int, **keys: object) -> dict[str, object]:
+    """The few run-config keys save_model itself reads (a run records all of them)."""
+    return {"model": model, "image-size": image_size, **keys}
+
+
+def _ggcnn_file(path: Path, **extra) -> tuple[Path, dict[str, torch.Tensor]]:
     torch.manual_seed(0)
     state = build_model("ggcnn").state_dict()
-    return save_model(path, "ggcnn", state, 96, 224, **metadata), state
+    return save_model(path, state, _config("ggcnn", 96, dataset="cornell"), input_crop_size=224, **extra), state
 
 
 def test_a_model_that_standardises_its_input_is_rebuilt_standardising(tmp_path: Path) -> None:
     torch.manual_seed(0)
     net = build_model("ggcnn", standardise_input=True)
-    path = save_model(tmp_path / "model.pt", "ggcnn", net.state_dict(), 32, None, standardise_input=True)
+    path = save_model(tmp_path / "model.pt", net.state_dict(), _config("ggcnn", 32, **{"standardise-input": True}),
+                      input_crop_size=None)
     model, meta = load_model(path)
     assert isinstance(model, StandardisedInput) and meta["standardise_input"] is True
     x = torch.randn(2, 4, 32, 32) * 0.02
@@ -68,11 +75,12 @@ def test_a_model_file_with_a_non_boolean_standardise_input_is_refused_naming_it(
 
 
 def test_a_saved_model_loads_back_with_its_weights_and_metadata(tmp_path: Path) -> None:
-    path, state = _ggcnn_file(tmp_path / "run" / "model.pt", dataset="cornell", epochs=3, test_accuracy=0.5)
+    path, state = _ggcnn_file(tmp_path / "run" / "model.pt", epochs=3, test_accuracy=0.5)
     model, meta = load_model(path)
     assert not model.training
-    assert meta == {"format": MODEL_FORMAT, "model": "ggcnn", "image_size": 96, "crop_size": 224,
-                    "standardise_input": False, "dataset": "cornell", "epochs": 3, "test_accuracy": 0.5}
+    assert meta == {"format": MODEL_FORMAT, "config": {"model": "ggcnn", "image-size": 96, "dataset": "cornell"},
+                    "model": "ggcnn", "image_size": 96, "crop_size": 224, "standardise_input": False, "epochs": 3,
+                    "test_accuracy": 0.5}
     loaded = model.state_dict()
     assert list(loaded) == list(state)
     assert all(torch.equal(loaded[key], state[key]) for key in state)
@@ -83,7 +91,8 @@ def test_a_saved_model_loads_back_with_its_weights_and_metadata(tmp_path: Path) 
 
 
 def test_whole_image_models_store_no_crop(tmp_path: Path) -> None:
-    path = save_model(tmp_path / "j.pt", "ggcnn-lite", build_model("ggcnn-lite").state_dict(), 96, None)
+    path = save_model(tmp_path / "j.pt", build_model("ggcnn-lite").state_dict(), _config("ggcnn-lite", 96),
+                      input_crop_size=None)
     assert load_model(path)[1]["crop_size"] is None
 
 
@@ -119,12 +128,12 @@ def test_other_formats_unknown_models_and_mismatched_weights_are_refused(tmp_pat
     state = build_model("ggcnn").state_dict()
     torch.save({"format": 99, "model": "ggcnn", "image_size": 96, "crop_size": None, "state_dict": state},
                tmp_path / "future.pt")
-    with pytest.raises(ValueError, match="future.pt: model file format 99"):
+    with pytest.raises(ValueError, match="future.pt: model file format 99, this mtf-grasp reads 1 and 2"):
         load_model(tmp_path / "future.pt")
-    save_model(tmp_path / "unknown.pt", "resnet", state, 96, None)
+    save_model(tmp_path / "unknown.pt", state, _config("resnet", 96), input_crop_size=None)
     with pytest.raises(ValueError, match="unknown.pt: unknown model 'resnet'"):
         load_model(tmp_path / "unknown.pt")
-    save_model(tmp_path / "wrong.pt", "grconvnet", state, 96, None)
+    save_model(tmp_path / "wrong.pt", state, _config("grconvnet", 96), input_crop_size=None)
     with pytest.raises(ValueError, match="wrong.pt: weights do not fit model 'grconvnet'"):
         load_model(tmp_path / "wrong.pt")
 
@@ -144,14 +153,20 @@ def test_a_file_with_a_pickled_callable_is_refused_and_the_callable_never_runs(t
 
 def test_metadata_must_be_plain_values_and_sizes_positive(tmp_path: Path) -> None:
     state = build_model("ggcnn-lite").state_dict()
-    with pytest.raises(ValueError, match="str, int, float, bool or None"):
-        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 96, 224, history=[1, 2])
-    with pytest.raises(ValueError, match="may not set format"):
-        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 96, 224, format=2)
-    with pytest.raises(ValueError, match="image_size"):
-        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 0, 224)
-    with pytest.raises(ValueError, match="crop_size"):
-        save_model(tmp_path / "m.pt", "ggcnn-lite", state, 96, 0)
+    config = _config("ggcnn-lite", 96)
+    with pytest.raises(ValueError, match="extra field values must be str, int, float, bool or None"):
+        save_model(tmp_path / "m.pt", state, config, input_crop_size=224, history=[1, 2])
+    with pytest.raises(ValueError, match="config values must be str, int, float, bool or None"):
+        save_model(tmp_path / "m.pt", state, {**config, "lr": [0.1]}, input_crop_size=224)
+    for field in ("format", "model", "image_size", "crop_size", "standardise_input"):
+        with pytest.raises(ValueError, match=f"may not set {field}"):
+            save_model(tmp_path / "m.pt", state, config, input_crop_size=224, **{field: "x"})
+    with pytest.raises(ValueError, match="config lacks image-size"):
+        save_model(tmp_path / "m.pt", state, {"model": "ggcnn-lite"}, input_crop_size=224)
+    with pytest.raises(ValueError, match="image-size must be a positive integer"):
+        save_model(tmp_path / "m.pt", state, _config("ggcnn-lite", 0), input_crop_size=224)
+    with pytest.raises(ValueError, match="input_crop_size"):
+        save_model(tmp_path / "m.pt", state, config, input_crop_size=0)
     assert not (tmp_path / "m.pt").exists()
 
 
@@ -173,3 +188,25 @@ def test_the_module_imports_neither_torch_nor_flower() -> None:
             "assert 'torch' not in sys.modules and 'flwr' not in sys.modules, sorted(sys.modules)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+
+
+def test_a_format_1_model_file_still_loads_with_its_snake_case_fields(tmp_path: Path) -> None:
+    # what every writer wrote before the run config was stored whole: no config, run-config values as fields
+    torch.manual_seed(0)
+    state = build_model("ggcnn-lite").state_dict()
+    old = {"format": 1, "model": "ggcnn-lite", "image_size": 48, "crop_size": 224, "standardise_input": False,
+           "state_dict": state, "dataset": "synthetic", "synthetic_version": 2, "split": "object-wise",
+           "test_fraction": 0.2, "seed": 4, "epochs": 3}
+    torch.save(old, tmp_path / "model.pt")
+    assert 1 in READABLE_FORMATS
+    model, meta = load_model(tmp_path / "model.pt")
+    assert meta == {key: value for key, value in old.items() if key != "state_dict"}
+    loaded = model.state_dict()
+    assert all(torch.equal(loaded[key], state[key]) for key in state)
+
+
+def test_a_format_2_file_without_its_run_config_is_refused(tmp_path: Path) -> None:
+    torch.save({"format": 2, "model": "ggcnn", "image_size": 96, "crop_size": 224,
+                "state_dict": build_model("ggcnn").state_dict()}, tmp_path / "model.pt")
+    with pytest.raises(ValueError, match=r"model.pt: not an mtf-grasp checkpoint \(format 2 without its run config"):
+        load_model(tmp_path / "model.pt")
