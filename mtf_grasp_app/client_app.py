@@ -12,6 +12,9 @@ Handlers (message types of :mod:`strategies.protocol`):
                       (:mod:`mtf_grasp_app.federation.delivery`).
 
 Per-node state lives in ``context.state`` (simulated robots share processes).
+
+Torch loads on the first message that builds a model (training or evaluation), once per process:
+``query`` and ``train.aggregate`` never need it, and a deployed robot starts a process per message.
 """
 
 from __future__ import annotations
@@ -21,11 +24,6 @@ import os
 import time
 
 import numpy as np
-
-# The first optimiser a process creates imports torch._dynamo (seconds on a busy machine). Importing
-# it here, when the ClientApp loads, keeps that cost out of a robot's first training message, whose
-# reply a short phase-timeout would otherwise miss.
-import torch._dynamo  # noqa: F401
 from flwr.app import Array, ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 from flwr.common import log
@@ -37,12 +35,12 @@ from mtf_grasp_app.federation.robot import (
     Phase,
     RobotData,
     RobotUpdate,
+    check_device,
     evaluate_arrays,
     load_robot_data,
     select_device,
     train_robot,
 )
-from mtf_grasp_app.grasp.threads import configure_threads
 from mtf_grasp_app.settings import RunSettings, load_settings
 from strategies.protocol import (
     AGGREGATION,
@@ -73,11 +71,21 @@ OWN_METRICS = "relay-own-metrics"
 LOCAL = "local-model"  # its last locally trained model (per-robot evaluation)
 
 
-def _robot(context: Context) -> tuple[RunSettings, RobotData]:
-    settings = load_settings(context.run_config, check_paths=False)
+def _prepare_torch() -> None:
+    """Load torch (the first time in this process) and set its threads, for a message that runs a model."""
+    # With torch._dynamo, which the first optimiser a process creates would import (seconds on a busy
+    # machine): loaded here, before a handler's clock starts, it stays out of the training it times.
+    import torch._dynamo  # noqa: F401
+
+    from mtf_grasp_app.grasp.threads import configure_threads
+
     # Under Ray each ClientApp actor gets OMP_NUM_THREADS = its CPUs; elsewhere use the machine.
     omp = os.environ.get("OMP_NUM_THREADS", "")
     configure_threads(int(omp) if omp.isdigit() and int(omp) > 0 else None)
+
+
+def _robot(context: Context) -> tuple[RunSettings, RobotData]:
+    settings = load_settings(context.run_config, check_paths=False)
     return settings, load_robot_data(settings, context.node_config)
 
 
@@ -130,6 +138,7 @@ def _train(message: Message, context: Context, action: str, start: ArrayRecord,
     model is kept as the robot's last local model when the run evaluates those (``evaluate-robots``):
     a thousand simulated robots' models would otherwise sit in their node states for nothing.
     """
+    _prepare_torch()
     started = time.time()
     settings, robot = _robot(context)
     nan = _inject(settings, robot, message, action)
@@ -149,7 +158,7 @@ def query(message: Message, context: Context) -> Message:
     """Report DDS and |D^r| (never the class histogram), and the robot's stable key."""
     settings, robot = _robot(context)
     _inject(settings, robot, message, "query")
-    select_device(settings, context.node_config)  # a device this robot lacks fails the ranking, before training
+    check_device(settings, context.node_config)  # a device this robot lacks fails the ranking, before training
     metrics = MetricRecord({NUM_EXAMPLES: robot.num_examples, DDS: robot.dds})
     if robot.partition_id >= 0:
         metrics["partition-id"] = robot.partition_id
@@ -218,6 +227,7 @@ def evaluate(message: Message, context: Context) -> Message:
 
     Of the sent model, or (config ``model = "local"``) of this robot's last local model.
     """
+    _prepare_torch()
     settings, robot = _robot(context)
     _inject(settings, robot, message, "evaluate")
     if str(_config(message).get("model", "")) == "local":

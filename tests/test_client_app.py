@@ -136,3 +136,30 @@ def test_robots_train_on_mirrored_images_when_the_run_config_asks(tiny_synthetic
         train_set = load_robot_data(settings, {"partition-id": 0, "num-partitions": N}).train_set(settings, seed=1)
         assert train_set.augment and train_set.mirror is mirror
     assert not load_settings(run_config(tiny_synthetic)).augment_mirror  # the default: quarter turns only
+
+
+def test_loading_the_client_app_and_answering_query_need_no_torch(tiny_synthetic):
+    # A deployed robot starts a process per message: one that only answers `query` must not pay for torch.
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = f"""
+import json, sys
+from flwr.app import ConfigRecord, Message, RecordDict
+from mtf_grasp_app.client_app import app
+from strategies import LocalGrid
+loaded = "torch" in sys.modules
+grid = LocalGrid(app, {{7: {{"partition-id": 1, "num-partitions": {N}}}}}, {run_config(tiny_synthetic)!r})
+query = Message(RecordDict({{"config": ConfigRecord()}}), dst_node_id=7, message_type="query")
+(reply,) = grid.pull_messages(grid.push_messages([query]))
+print(json.dumps({{"loaded": loaded, "answered": "torch" in sys.modules, "error": reply.has_error(),
+                  "metrics": sorted(reply.content["metrics"]) if not reply.has_error() else reply.error.reason}}))
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result == {"loaded": False, "answered": False, "error": False,
+                      "metrics": ["dds", "num-examples", "partition-id"]}

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-import mtf_grasp_app.federation.robot as robot_module
+import mtf_grasp_app.grasp.training as training_module
 from mtf_grasp_app.client_app import app as client_app
 from mtf_grasp_app.federation.robot import select_device
 from mtf_grasp_app.grasp import devices
@@ -150,14 +150,14 @@ def test_auto_trains_on_the_cpu_here(tiny_synthetic, tmp_path, monkeypatch):
     if torch.cuda.is_available():
         pytest.skip("this machine has a GPU: auto picks it")
     used: list[torch.device] = []
-    original = robot_module.train_local
+    original = training_module.train_local  # what train_robot calls (it imports it when it runs)
 
     def recording_train_local(model, *args, **kwargs):
         stats = original(model, *args, **kwargs)
         used.append(next(model.parameters()).device)
         return stats
 
-    monkeypatch.setattr(robot_module, "train_local", recording_train_local)
+    monkeypatch.setattr(training_module, "train_local", recording_train_local)
     config = run_config(tiny_synthetic, tmp_path, "auto", device="auto", **{"num-server-rounds": 1})
     serve(config)
     assert results(config)["status"] == "completed"
@@ -201,7 +201,8 @@ def test_cpu_training_gives_the_same_weights_and_loss_as_before(optimizer, momen
 
 
 def test_simulate_passes_gpus_per_robot_as_client_resources(monkeypatch, tmp_path):
-    from mtf_grasp_app.commands import flower_processes, simulate
+    from mtf_grasp_app.commands import simulate
+    from mtf_grasp_app.commands.processes import FlowerProcesses
 
     seen: dict[str, object] = {}
 
@@ -209,8 +210,8 @@ def test_simulate_passes_gpus_per_robot_as_client_resources(monkeypatch, tmp_pat
         seen.update(federation_config)
         return 1, "finished:completed"
 
-    monkeypatch.setattr(flower_processes, "flwr_run", fake_flwr_run)
-    monkeypatch.setattr(flower_processes.FlowerProcesses, "superlink", lambda *a, **k: None)
+    monkeypatch.setattr(simulate, "flwr_run", fake_flwr_run)
+    monkeypatch.setattr(FlowerProcesses, "superlink", lambda *a, **k: None)
     parser = argparse.ArgumentParser()
     simulate.configure_parser(parser)
     args = parser.parse_args(["--gpus-per-robot", "0.5", "--work-dir", str(tmp_path)])

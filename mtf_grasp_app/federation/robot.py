@@ -13,6 +13,10 @@ A robot finds its data from its node config:
 
 A robot trains on the device its node config's ``device`` names, else the run config's
 (:func:`select_device`; ``auto`` = CUDA when this robot has it).
+
+Torch, and the modules built on it, load in the functions that build or run a model, not when this
+module loads: a process that only reads a robot's data and scores (a ``query`` message) never
+imports it.
 """
 
 from __future__ import annotations
@@ -24,24 +28,29 @@ import logging
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from flwr.app import ArrayRecord
 from flwr.common import log
 
-from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSpec, DataSplits, load_data
 from mtf_grasp_app.data.partitioning import PartitionSpec, RobotShare, class_counts, shares
-from mtf_grasp_app.grasp.devices import resolve_device
+from mtf_grasp_app.federation.arrays import torch_state_dict
+from mtf_grasp_app.grasp.devices import AUTO, check_device_name, resolve_device
 from mtf_grasp_app.grasp.models import build_model
-from mtf_grasp_app.grasp.training import EvalStats, TrainStats, evaluate, train_local
 from mtf_grasp_app.settings import ConfigError, RunSettings
 from strategies.aggregation import fednova_normaliser
 from strategies.ranking import data_distribution_score
 
+if TYPE_CHECKING:
+    import torch
+
+    from mtf_grasp_app.data.dataset import GraspDataset
+    from mtf_grasp_app.grasp.training import EvalStats, TrainStats
+
 __all__ = ["Phase", "RobotData", "load_robot_data", "derive_seed", "new_model", "model_from_arrays",
-           "train_robot", "RobotUpdate", "evaluate_arrays", "select_device"]
+           "train_robot", "RobotUpdate", "evaluate_arrays", "check_device", "select_device"]
 
 class Phase(enum.StrEnum):
     """What a training seed is for: a top-level robot's e_t epochs, any robot's own epochs, init."""
@@ -72,7 +81,6 @@ class RobotData:
     data: DataSplits
     train_rows: tuple[int, ...]  # rows of data.train this robot holds
     class_counts: tuple[int, ...]
-    test: GraspDataset
     seed_id: int  # what its training seeds derive from (see load_robot_data)
 
     @property
@@ -85,8 +93,17 @@ class RobotData:
         """The robot's data distribution score (the only thing it tells about its classes)."""
         return data_distribution_score(self.class_counts)
 
+    @functools.cached_property
+    def test(self) -> GraspDataset:
+        """The robot's test set (built on first use: a robot that only answers ``query`` needs no torch)."""
+        from mtf_grasp_app.data.dataset import GraspDataset
+
+        return GraspDataset(self.data.test, None, augment=False)
+
     def train_set(self, settings: RunSettings, seed: int) -> GraspDataset:
         """The robot's training samples with augmentation seeded by ``seed``."""
+        from mtf_grasp_app.data.dataset import GraspDataset
+
         return GraspDataset(self.data.train, list(self.train_rows), augment=settings.augment, seed=seed,
                             mirror=settings.augment_mirror)
 
@@ -134,8 +151,7 @@ def _robot_data(spec: DataSpec, partition_spec: PartitionSpec | None, partition_
     else:
         share = _fleet_shares(spec, partition_spec, num_robots, data)[partition_id]
         rows, counts, seed_id = share.rows, share.class_counts, partition_id
-    robot_data = RobotData(partition_id, data, rows, counts, GraspDataset(data.test, None, augment=False),
-                           seed_id=seed_id)
+    robot_data = RobotData(partition_id, data, rows, counts, seed_id=seed_id)
     if sum(1 for c in counts if c) == 1:
         log(logging.WARNING, "Robot %d holds a single class (DDS 1.0)", partition_id)
     log(logging.INFO, "Robot %d: %d training samples, class counts %s", partition_id, len(rows), list(counts))
@@ -165,6 +181,26 @@ def select_device(settings: RunSettings, node_config: Mapping[str, object] | Non
         raise ConfigError("device", str(err)) from None
 
 
+def check_device(settings: RunSettings, node_config: Mapping[str, object] | None = None) -> None:
+    """Raise what :func:`select_device` raises, loading torch only for a named CUDA device.
+
+    ``auto`` and ``cpu`` exist on every machine, so a robot checking its device before any training
+    (``query``) needs torch only to look for a GPU it was told to use.
+
+    Raises
+    ------
+    ConfigError, ValueError
+        As :func:`select_device`.
+    """
+    name = str(node_config["device"]) if node_config and "device" in node_config else settings.device
+    try:
+        if check_device_name(name) in (AUTO, "cpu"):
+            return
+    except ValueError:
+        pass  # misspelt: select_device says so, naming where it came from
+    select_device(settings, node_config)
+
+
 # (spec, partition, n) -> (the data they were computed on, every robot's share)
 _SHARES: dict[tuple[DataSpec, PartitionSpec, int], tuple[DataSplits, tuple[RobotShare, ...]]] = {}
 
@@ -188,6 +224,8 @@ def _fleet_shares(spec: DataSpec, partition_spec: PartitionSpec, num_robots: int
 
 def new_model(settings: RunSettings, seed: int | None = None) -> torch.nn.Module:
     """A freshly initialised model of the configured kind (seeded)."""
+    import torch
+
     torch.manual_seed(settings.seed if seed is None else seed)
     return build_model(settings.model, standardise_input=settings.standardise_input)
 
@@ -196,7 +234,7 @@ def model_from_arrays(settings: RunSettings, arrays: ArrayRecord,
                       device: torch.device | None = None) -> torch.nn.Module:
     """Build the configured model, load ``arrays`` into it (strictly), move it to ``device``."""
     model = build_model(settings.model, standardise_input=settings.standardise_input)
-    model.load_state_dict(arrays.to_torch_state_dict(), strict=True)
+    model.load_state_dict(torch_state_dict(arrays), strict=True)
     return model if device is None else model.to(device)
 
 
@@ -212,6 +250,10 @@ class RobotUpdate:
 def train_robot(settings: RunSettings, robot: RobotData, arrays: ArrayRecord, epochs: int,
                 server_round: int, phase: Phase, device: torch.device | None = None) -> RobotUpdate:
     """Train ``epochs`` epochs from ``arrays`` on the robot's data, on ``device`` (None: the CPU)."""
+    import torch
+
+    from mtf_grasp_app.grasp.training import train_local
+
     model = model_from_arrays(settings, arrays, device)
     seed = derive_seed(settings.seed, server_round, robot.seed_id, phase)
     # Anything drawing from torch's global generator (e.g. dropout) draws from this robot's seed,
@@ -228,5 +270,7 @@ def train_robot(settings: RunSettings, robot: RobotData, arrays: ArrayRecord, ep
 def evaluate_arrays(settings: RunSettings, arrays: ArrayRecord, dataset: GraspDataset,
                     device: torch.device | None = None) -> EvalStats:
     """Grasp accuracy (rectangle metric) and loss of ``arrays`` on ``dataset``, on ``device``."""
+    from mtf_grasp_app.grasp.training import evaluate
+
     return evaluate(model_from_arrays(settings, arrays, device), dataset, batch_size=32)
 

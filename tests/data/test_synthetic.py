@@ -43,7 +43,7 @@ from mtf_grasp_app.data.synthetic.writer import read_synthetic_metadata
 from mtf_grasp_app.grasp.geometry import Grasp
 
 SMALL = (2, 3, 2, 2, 2, 2, 3)  # 16 images, every class present
-#: This file pins generator version 1, the built-in set of sessions 1-21 that every grid of docs/experiments.md
+#: This file pins generator version 1, the original labels that every grid of docs/experiments.md
 #: was measured on; later versions add labels only (tests/data/test_synthetic_v2.py, test_look_alikes.py).
 V1 = 1
 
@@ -62,6 +62,7 @@ def _digest(folder: Path) -> dict[str, str]:
     }
 
 
+@pytest.mark.slow
 def test_layout_reads_back_through_cornell_reader(small_dataset: Path) -> None:
     names = sorted(p.name for p in (small_dataset / "01").iterdir())
     assert names[:4] == ["pcd0100cneg.txt", "pcd0100cpos.txt", "pcd0100d.tiff", "pcd0100r.png"]
@@ -122,6 +123,7 @@ def test_files_hold_the_generated_views(small_dataset: Path) -> None:
         np.testing.assert_allclose(read_rectangles(Path(f"{stem}cneg.txt"))[0], view.negatives, atol=5e-4)
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes(tmp_path: Path, small_dataset: Path) -> None:
     again = generate_synthetic(tmp_path / "again", seed=5, class_counts=SMALL, progress=False, version=V1)
     assert _digest(again) == _digest(small_dataset)
@@ -130,8 +132,8 @@ def test_same_seed_same_bytes(tmp_path: Path, small_dataset: Path) -> None:
     assert _digest(other)["01/pcd0100r.png"] != _digest(small_dataset)["01/pcd0100r.png"]
 
 
-# Measured with the generator as it was before its split into objects/scene/writer (commit
-# ccc10ec, data/synthetic.py), seed 0, one image per class. A change of either value changes the
+# Measured with the generator as one module, before its split into objects/scene/writer (the bytes did
+# not change), seed 0, one image per class. A change of either value changes the
 # dataset that every grid of docs/experiments.md was measured on: add a generator version (GENERATOR_VERSIONS, the
 # cache folder's name) and measure them again.
 SEVEN_VIEWS_SHA256 = "125a9be75929165a5c4359f10b25bf4c4e5daba30ad227af4dc73708f245fec0"
@@ -152,9 +154,12 @@ def test_rendered_views_for_a_fixed_seed_are_pinned() -> None:
     assert digest.hexdigest() == SEVEN_VIEWS_SHA256
 
 
-def test_written_files_for_a_fixed_seed_are_pinned(tmp_path: Path) -> None:
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_written_files_for_a_fixed_seed_are_pinned(tmp_path: Path, workers: int) -> None:
     # If only this one fails, the PNG/TIFF encoders changed (an OpenCV upgrade), not the rendering.
-    out = generate_synthetic(tmp_path / "seven", seed=0, class_counts=(1,) * 7, progress=False, version=V1)
+    out = generate_synthetic(tmp_path / "seven", seed=0, class_counts=(1,) * 7, progress=False, version=V1,
+                             workers=workers)
     files = _digest(out)
     assert len(files) == 7 * 4 + 3  # four files per image, z.txt, categories.csv, synthetic.json
     listing = "".join(f"{name} {sha}\n" for name, sha in files.items())
@@ -225,12 +230,13 @@ def test_interrupted_generation_leaves_nothing(tmp_path: Path, monkeypatch: pyte
             raise KeyboardInterrupt
         written.append(view.sample_id)
 
-    monkeypatch.setattr(writer, "_write_view", failing_write)
+    monkeypatch.setattr(writer, "_write_view", failing_write)  # reaches this process only: workers=1
     with pytest.raises(KeyboardInterrupt):
-        generate_synthetic(tmp_path / "data", class_counts=SMALL, progress=False)
+        generate_synthetic(tmp_path / "data", class_counts=SMALL, progress=False, workers=1)
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_set_another_process_finished_meanwhile_is_used(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -239,8 +245,8 @@ def test_a_set_another_process_finished_meanwhile_is_used(
     target = writer.synthetic_cache_folder(seed=0, num_images=7, root=tmp_path)
     write_views = writer._write_views
 
-    def finished_elsewhere_meanwhile(folder: Path, views, advance):  # noqa: ANN001, ANN202
-        written = write_views(folder, views, advance)
+    def finished_elsewhere_meanwhile(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        written = write_views(*args, **kwargs)
         monkeypatch.setattr(writer, "_write_views", write_views)  # the other process writes plainly
         generate_synthetic(target, seed=0, class_counts=(1,) * 7, progress=False)
         return written
@@ -251,6 +257,7 @@ def test_a_set_another_process_finished_meanwhile_is_used(
     assert sorted(p.name for p in tmp_path.iterdir()) == [target.name]  # this process's copy is gone
 
 
+@pytest.mark.slow
 def test_progress_bar_off_a_terminal_is_one_plain_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -288,6 +295,7 @@ def test_ensure_synthetic_uses_cache_dir(tmp_path: Path, monkeypatch: pytest.Mon
     assert ensure_synthetic(seed=4) == tmp_path / "cache" / "synthetic-v3-seed4"
 
 
+@pytest.mark.slow
 def test_cli_synth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
     assert main(["synth", "--out", str(out), "--seed", "1", "--scale", "0.001", "--quiet"]) == 0
@@ -326,6 +334,7 @@ def test_cache_folder_is_keyed_by_seed_and_size(tmp_path: Path) -> None:
     assert synthetic_cache_folder(3, 9900, tmp_path) == tmp_path / "synthetic-v3-seed3-n9900"
 
 
+@pytest.mark.slow
 def test_ensure_synthetic_generates_each_size_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
     real = writer.generate_synthetic
@@ -344,6 +353,7 @@ def test_ensure_synthetic_generates_each_size_once(tmp_path: Path, monkeypatch: 
         ensure_synthetic(seed=1, root=tmp_path, num_images=3)
 
 
+@pytest.mark.slow
 def test_cli_synth_num_images_into_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setenv("MTF_GRASP_CACHE", str(tmp_path / "cache"))
@@ -354,7 +364,7 @@ def test_cli_synth_num_images_into_the_cache(tmp_path: Path, monkeypatch: pytest
     assert main(["synth", "--num-images", "8", "--seed", "2", "--quiet"]) == 0
     assert f"8 images already in the cache at {folder}" in capsys.readouterr().out
     assert main(["synth", "--num-images", "3", "--quiet"]) == 2
-    assert "number of images must be in [7, 9900]" in capsys.readouterr().out
+    assert "number of images must be in [7, 9900]" in capsys.readouterr().err  # one line, as every user error
     assert main(["synth", "--scale", "0.01", "--quiet"]) == 2  # the cache holds --num-images sizes only
 
 

@@ -82,7 +82,7 @@ def test_rim_copies_stay_on_the_arc_and_skip_other_grasps() -> None:
 def test_version_is_checked_and_names_the_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert GENERATOR_VERSIONS == (1, 2, 3)
     assert synthetic_cache_folder(3, root=tmp_path, version=2) == tmp_path / "synthetic-v2-seed3"
-    assert synthetic_cache_folder(3, root=tmp_path) == tmp_path / "synthetic-v3-seed3"  # the default since session 22
+    assert synthetic_cache_folder(3, root=tmp_path) == tmp_path / "synthetic-v3-seed3"  # the default version
     with pytest.raises(ValueError, match=r"version must be one of \(1, 2, 3\), got 4"):
         synthetic_cache_folder(0, version=4)
     with pytest.raises(ValueError, match="version"):
