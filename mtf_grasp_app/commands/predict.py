@@ -7,8 +7,8 @@ size. The crop's centre cannot be the mean of the ground-truth rectangles as in 
 there are none, so:
 
 * with ``--annotations`` (Cornell ``cpos.txt`` or Jacquard ``grasps.txt``, chosen by the file
-  name: ``*grasps.txt`` is Jacquard, any other ``*.txt`` Cornell) the crop is centred on the mean
-  of their vertices, exactly as in training;
+  name: ``*grasps.txt`` and a robot folder's ``*_grasps.jacquard.txt`` are Jacquard, any other
+  ``*.txt`` Cornell) the crop is centred on the mean of their vertices, exactly as in training;
 * without, it is centred on the image centre.
 
 A model trained on whole images (Jacquard, crop size None) resizes the whole image instead;
@@ -31,9 +31,10 @@ import torch
 
 from mtf_grasp_app.commands.overlays import Prediction, draw_prediction, to_image_grasp, top_grasp
 from mtf_grasp_app.data.cornell import read_rectangles
-from mtf_grasp_app.data.images import read_depth_tiff, read_rgb
+from mtf_grasp_app.data.images import read_depth, read_rgb
 from mtf_grasp_app.data.jacquard import read_jacquard_grasps
 from mtf_grasp_app.data.preprocess import crop_window, image_to_model, preprocess_sample
+from mtf_grasp_app.errors import ArgumentError, DataError
 from mtf_grasp_app.grasp.checkpoint import load_model
 from mtf_grasp_app.grasp.metric import is_grasp_success
 
@@ -42,14 +43,14 @@ __all__ = ["Prediction", "configure_parser", "draw_prediction", "predict_image",
 def read_annotations(path: str | Path) -> np.ndarray:
     """Read ground-truth rectangles ``(k, 4, 2)`` from a Cornell ``cpos.txt`` or Jacquard ``grasps.txt``."""
     path = Path(path)
-    if path.name.endswith("grasps.txt"):
+    if path.name.endswith(("grasps.txt", "_grasps.jacquard.txt")):
         rectangles = read_jacquard_grasps(path)
     elif path.suffix == ".txt":
         rectangles, _ = read_rectangles(path)
     else:
-        raise ValueError(f"annotations {path}: expected a Cornell cpos.txt or a Jacquard *_grasps.txt")
+        raise ArgumentError(f"--annotations {path}: expected a Cornell cpos.txt or a Jacquard *_grasps.txt")
     if len(rectangles) == 0:
-        raise ValueError(f"annotations {path}: no usable rectangle")
+        raise DataError(f"annotations {path}: no usable rectangle")
     return rectangles
 
 
@@ -106,7 +107,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, required=True,
                         help="model.pt of train-central or of a federated run (or the folder holding it)")
     parser.add_argument("--rgb", type=Path, required=True, help="colour image (PNG)")
-    parser.add_argument("--depth", type=Path, required=True, help="depth image (float32 TIFF, metres)")
+    parser.add_argument("--depth", type=Path, required=True,
+                        help="depth image: float TIFF or .npy of metres, or 16-bit PNG of millimetres")
     parser.add_argument("--out", type=Path, required=True, help="PNG to write")
     parser.add_argument("--annotations", type=Path, default=None, help="Cornell cpos.txt or Jacquard *_grasps.txt")
     parser.add_argument("--crop-size", type=int, default=None,
@@ -118,9 +120,10 @@ def run(args: argparse.Namespace) -> int:
     model, meta = load_model(args.checkpoint)
     crop_size = meta["crop_size"] if args.crop_size is None else (args.crop_size or None)
     rgb = read_rgb(args.rgb)
-    depth = read_depth_tiff(args.depth)
+    depth = read_depth(args.depth)
     if depth.shape != rgb.shape[:2]:
-        raise ValueError(f"depth {args.depth} is {depth.shape[::-1]} but RGB {args.rgb} is {rgb.shape[1::-1]}")
+        raise ArgumentError(f"--depth {args.depth} is {depth.shape[::-1]} px but --rgb {args.rgb} is "
+                            f"{rgb.shape[1::-1]} px: give the two images of one view")
     annotations = None if args.annotations is None else read_annotations(args.annotations)
     prediction = predict_image(model, rgb, depth, int(meta["image_size"]), crop_size, annotations)  # type: ignore[arg-type]
 

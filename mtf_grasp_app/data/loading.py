@@ -17,6 +17,10 @@ Datasets and where their categories come from:
 * ``"jacquard"`` — :func:`~mtf_grasp_app.data.jacquard.read_jacquard` (perfect depth) on
   ``data_dir``, no crop (the whole image is resized; ``crop_size`` is ignored). Categories: the
   ``categories`` CSV, else ``data_dir/categories.csv``, else the object (ShapeNet) id.
+* ``"folder"`` — :func:`~mtf_grasp_app.data.folder.read_folder` on ``data_dir``: a robot's own
+  recordings (``<name>_rgb.png``, ``<name>_depth.png|.tiff|.npy``, ``<name>_grasps.cornell.txt|.jacquard.txt``),
+  cropped as Cornell's. Categories: the ``categories`` CSV, else ``data_dir/categories.csv``, else the
+  object id (the sample's folder name).
 
 The test set is held out first (:mod:`mtf_grasp_app.data.splits`), on the whole dataset; only the
 training part is ever partitioned to robots. Results are memoised in-process by their spec (with
@@ -25,7 +29,6 @@ its paths resolved), so simulated robots sharing a process load and split the da
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 from dataclasses import dataclass
@@ -33,90 +36,19 @@ from pathlib import Path
 
 from mtf_grasp_app.data.categories import PAPER_CLASSES, assign_categories, categories_from_z_txt, read_categories_csv
 from mtf_grasp_app.data.cornell import read_cornell
+from mtf_grasp_app.data.folder import read_folder
 from mtf_grasp_app.data.jacquard import read_jacquard
 from mtf_grasp_app.data.preprocess import PreparedArrays, prepare
 from mtf_grasp_app.data.samples import SampleFiles
+from mtf_grasp_app.data.specs import DATASETS, DataSpec
 from mtf_grasp_app.data.splits import SPLITS, split_indices
-from mtf_grasp_app.data.synthetic import DEFAULT_GENERATOR_VERSION, DEFAULT_IMAGES, ensure_synthetic
+from mtf_grasp_app.data.synthetic import ensure_synthetic
+from mtf_grasp_app.errors import DataError
 
-__all__ = ["DATASETS", "DataSpec", "DataSplits", "clear_loaded", "dataset_records", "load_data"]
+__all__ = ["DATASETS", "DataSpec", "DataSplits", "clear_loaded", "dataset_categories", "dataset_records",
+           "load_data"]
 
 logger = logging.getLogger(__name__)
-
-#: Dataset names :func:`load_data` accepts.
-DATASETS = ("synthetic", "cornell", "jacquard")
-
-
-@dataclass(frozen=True)
-class DataSpec:
-    """Which samples, preprocessed how, split how: everything :func:`load_data` needs.
-
-    Attributes
-    ----------
-    dataset : {"synthetic", "cornell", "jacquard"}
-        Which reader to use (see the module docstring).
-    data_dir : str
-        Dataset folder; required for ``"cornell"`` and ``"jacquard"``; empty for ``"synthetic"``
-        means the built-in set in the cache.
-    categories : str
-        Categories file (``*.csv``, or Cornell's ``z.txt``); empty: see the module docstring.
-    image_size : int
-        Model input side.
-    crop_size : int
-        Cornell-style crop side in original pixels; ignored for Jacquard.
-    split : {"image-wise", "object-wise"}
-        Held-out protocol.
-    test_fraction : float
-        Share of samples held out for testing.
-    seed : int
-        Seed of the image-wise shuffle.
-    synthetic_images : int
-        Size of the built-in synthetic set (``dataset="synthetic"`` without ``data_dir``), split
-        over the classes in the paper's proportions; the default 885 is the paper's own counts.
-    synthetic_version : int
-        Generator version of the built-in set's labels
-        (:data:`~mtf_grasp_app.data.synthetic.GENERATOR_VERSIONS`); a ``data_dir`` set has its own.
-    """
-
-    dataset: str
-    data_dir: str
-    categories: str
-    image_size: int
-    crop_size: int
-    split: str
-    test_fraction: float
-    seed: int
-    synthetic_images: int = DEFAULT_IMAGES
-    synthetic_version: int = DEFAULT_GENERATOR_VERSION
-
-    @property
-    def input_crop_size(self) -> int | None:
-        """The crop model inputs are cut with: ``crop_size``, or None where whole images are resized (Jacquard)."""
-        return None if self.dataset == "jacquard" else self.crop_size
-
-    @property
-    def builtin_synthetic(self) -> bool:
-        """Whether the samples are the built-in synthetic set (``synthetic_images``, ``synthetic_version``)."""
-        return self.dataset == "synthetic" and not self.data_dir
-
-    @property
-    def builtin_version(self) -> int | None:
-        """The built-in set's generator version, or None where the samples come from ``data_dir``."""
-        return self.synthetic_version if self.builtin_synthetic else None
-
-    def resolved(self) -> DataSpec:
-        """The same spec with absolute paths, so one folder named two ways is loaded once.
-
-        ``synthetic_images`` and ``synthetic_version`` only matter for the built-in set; elsewhere they
-        take their defaults, so they do not split the in-process memo.
-        """
-        def resolve(path: str) -> str:
-            return str(Path(path).expanduser().resolve()) if path else ""
-
-        builtin = self.builtin_synthetic
-        return dataclasses.replace(self, data_dir=resolve(self.data_dir), categories=resolve(self.categories),
-                                   synthetic_images=self.synthetic_images if builtin else DEFAULT_IMAGES,
-                                   synthetic_version=self.synthetic_version if builtin else DEFAULT_GENERATOR_VERSION)
 
 
 @dataclass(frozen=True)
@@ -167,10 +99,11 @@ def _mapping_from_file(path: Path, dataset: str) -> dict[str, str]:
     suffix = path.suffix.lower()
     if suffix == ".csv":
         return read_categories_csv(path)
-    if suffix == ".txt" and dataset != "jacquard":
+    z_txt_read = dataset in ("synthetic", "cornell")  # z.txt keys Cornell's pcdXXXX ids
+    if suffix == ".txt" and z_txt_read:
         return categories_from_z_txt(path)
-    expected = "a .csv file" if dataset == "jacquard" else "a .csv file or Cornell's z.txt"
-    raise ValueError(f"categories file {path}: unknown format, expected {expected}")
+    expected = "a .csv file or Cornell's z.txt" if z_txt_read else "a .csv file"
+    raise DataError(f"categories file {path}: unknown format, expected {expected}")
 
 
 def _categories(
@@ -179,7 +112,7 @@ def _categories(
     """Category per record and a description of where they came from."""
     if categories:
         candidates = [Path(categories).expanduser()]
-    elif dataset == "jacquard":
+    elif dataset in ("jacquard", "folder"):
         candidates = [root / "categories.csv"]
     else:
         candidates = [root / "categories.csv", root / "z.txt"]
@@ -217,6 +150,9 @@ def _read_records(spec: DataSpec) -> tuple[list[SampleFiles], Path]:
     if dataset == "jacquard":
         root = _existing_dir(data_dir, dataset)
         return read_jacquard(root, depth="perfect"), root
+    if dataset == "folder":
+        root = _existing_dir(data_dir, dataset)
+        return read_folder(root), root
     raise ValueError(f"unknown dataset {dataset!r}; expected one of {', '.join(DATASETS)}")
 
 
@@ -235,6 +171,17 @@ def dataset_records(spec: DataSpec) -> tuple[list[SampleFiles], Path]:
         raise ValueError(f"unknown dataset {spec.dataset!r}; expected one of {', '.join(DATASETS)}")
     resolved = spec.resolved()
     return _read_records(resolved)
+
+
+def dataset_categories(spec: DataSpec, records: list[SampleFiles], root: Path) -> tuple[list[str], str]:
+    """Each record's category as :func:`load_data` assigns it, and where they came from (a file, or "object ids").
+
+    Raises
+    ------
+    ValueError, FileNotFoundError
+        The categories file is missing (when named), malformed, or lacks a record's sample id.
+    """
+    return _categories(records, spec.dataset, root, spec.resolved().categories)
 
 
 def load_data(spec: DataSpec) -> DataSplits:
@@ -268,7 +215,7 @@ def load_data(spec: DataSpec) -> DataSplits:
 def _load_resolved(spec: DataSpec) -> DataSplits:
     records, root = _read_records(spec)
     if not records:
-        raise ValueError(f"dataset {spec.dataset!r} at {root} has no usable sample")
+        raise DataError(f"dataset {spec.dataset!r} at {root} has no usable sample")
     labels, label_source = _categories(records, spec.dataset, root, spec.categories)
     prepared = prepare(
         records,

@@ -17,6 +17,7 @@ from mtf_grasp_app.data.preprocess import model_to_image
 from mtf_grasp_app.grasp.checkpoint import load_model, save_model
 from mtf_grasp_app.grasp.geometry import Grasp
 from mtf_grasp_app.grasp.models import build_model
+from mtf_grasp_app.settings import RunSettings
 from tests.helpers import FixedMaps
 
 
@@ -77,7 +78,8 @@ def test_read_annotations_picks_the_format_by_name(tmp_path: Path):
 @pytest.fixture()
 def untrained_checkpoint(tmp_path: Path) -> Path:
     torch.manual_seed(0)
-    return save_model(tmp_path / "model.pt", "ggcnn", build_model("ggcnn").state_dict(), 96, 224)
+    config = RunSettings(model="ggcnn", image_size=96, crop_size=224).to_run_config()
+    return save_model(tmp_path / "model.pt", build_model("ggcnn").state_dict(), config, input_crop_size=224)
 
 
 def test_predict_on_a_real_cornell_sample(cornell_dir: Path, untrained_checkpoint: Path, tmp_path: Path, capsys):
@@ -98,7 +100,8 @@ def test_predict_on_a_real_cornell_sample(cornell_dir: Path, untrained_checkpoin
 
 def test_predict_on_a_real_jacquard_view_uses_the_whole_image(jacquard_dir: Path, tmp_path: Path, capsys):
     torch.manual_seed(0)
-    checkpoint = save_model(tmp_path / "j.pt", "ggcnn", build_model("ggcnn").state_dict(), 96, None)
+    config = RunSettings(model="ggcnn", image_size=96, dataset="jacquard").to_run_config()
+    checkpoint = save_model(tmp_path / "j.pt", build_model("ggcnn").state_dict(), config, input_crop_size=None)
     stem = jacquard_dir / "1a9fa4c269cfcc1b738e43095496b061" / "0_1a9fa4c269cfcc1b738e43095496b061"
     out = tmp_path / "j.png"
     code = main([
@@ -139,6 +142,7 @@ def test_predict_loads_the_model_of_train_central(tiny_synthetic: Path, tmp_path
     assert annotated >= 3 and f"against {annotated} annotated rectangles" in printed
 
 
+@pytest.mark.slow
 def test_predict_loads_the_model_of_a_federated_run(tiny_synthetic: Path, tmp_path: Path, capsys, monkeypatch):
     # the real ServerApp and ClientApp in one process (see tests/federation/test_reliability.py)
     import json
@@ -154,7 +158,9 @@ def test_predict_loads_the_model_of_a_federated_run(tiny_synthetic: Path, tmp_pa
     model_file = tmp_path / "fed" / "model.pt"
     model, meta = load_model(model_file)
     assert (meta["model"], meta["image_size"], meta["crop_size"]) == ("grconvnet-lite", 32, 224)
-    assert (meta["dataset"], meta["strategy"], meta["rounds"]) == ("synthetic", "mtf-avg", 1)
+    recorded = meta["config"]
+    assert (recorded["dataset"], recorded["strategy"], recorded["num-server-rounds"]) == ("synthetic", "mtf-avg", 1)
+    assert recorded == load_settings(config).to_run_config()
     # it is the final global model: it scores what the run recorded on the server's test set
     final = json.loads((tmp_path / "fed" / "results.json").read_text())["final"]
     scored = evaluate(model, server_test_set(load_settings(config)))
@@ -171,7 +177,6 @@ def test_jacquard_models_of_both_writers_store_no_crop(jacquard_dir: Path, tmp_p
     from flwr.app import ArrayRecord
 
     from mtf_grasp_app.federation.results import RunRecorder
-    from mtf_grasp_app.settings import RunSettings
 
     code = main([
         "train-central", "--dataset", "jacquard", "--data-dir", str(jacquard_dir), "--image-size", "32",

@@ -176,6 +176,7 @@ def test_the_run_config_takes_the_folder_dataset(tmp_path: Path):
 
 
 # ---------------------------------------------------------------------------- a real Cornell image, converted
+@pytest.mark.slow
 def test_a_converted_cornell_image_gives_the_same_network_input(real_cornell_dir: Path, tmp_path: Path):
     every = read_cornell(real_cornell_dir)
     # every image as a millimetre PNG; a few as float metres (TIFF, NPY), which must match exactly
@@ -199,6 +200,7 @@ def test_a_converted_cornell_image_gives_the_same_network_input(real_cornell_dir
             assert depth_error == 0  # the same float32 metres
 
 
+@pytest.mark.slow
 def test_a_converted_cornell_folder_scores_the_same_in_evaluate(real_cornell_dir: Path, tmp_path: Path,
                                                                monkeypatch: pytest.MonkeyPatch, capsys):
     monkeypatch.setenv("MTF_GRASP_THREADS", "1")

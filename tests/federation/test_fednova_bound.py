@@ -38,6 +38,7 @@ def serve(data_dir: Path, out: Path, strategy: str, bound: float) -> tuple[dict[
     return results, model, grid
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["fednova", "mtf-nova"])
 def test_the_bound_changes_fednovas_step_and_only_when_asked(strategy, tiny_synthetic, tmp_path):
     # Execute: the paper's step (0) and the strongest bound (1: the updates weigh 1x at most)

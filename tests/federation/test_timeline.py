@@ -37,6 +37,7 @@ def serve(data_dir: Path, out: Path, strategy: str) -> dict[str, Any]:
     return json.loads((out / strategy / "results.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["mtf-avg", "fedavg"])
 def test_every_round_records_which_robot_trained_when_on_which_worker(tiny_synthetic, tmp_path, strategy):
     # Execute

@@ -99,6 +99,7 @@ def test_a_missing_equivariant_module_fails_only_when_asked_for(monkeypatch: pyt
     assert count_parameters(build_model("ggcnn")) == 69_812
 
 
+@pytest.mark.slow
 def test_the_registry_imports_without_torch() -> None:
     # the run settings read MODEL_NAMES from here; torch must load only when a model is built
     import subprocess
@@ -219,7 +220,7 @@ def test_the_default_model_comes_first_and_is_grconvnet_lite_at_48_px() -> None:
 
     defaults = RunSettings()
     assert MODEL_NAMES[0] == defaults.model == "grconvnet-lite"  # the CPU default comes first
-    assert defaults.image_size == 48  # docs/pipeline.md: as accurate as 96 px at a third of the time
+    assert defaults.image_size == 48  # docs/models.md: more accurate than 96 px at a quarter of the cost
 
 
 def _receptive_field(name: str, size: int = 96) -> tuple[int, int]:
