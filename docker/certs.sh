@@ -21,8 +21,10 @@
 #   KEY_OWNER      user[:group] to hand server.key to (chown, so as root), e.g. 49999:49999, the
 #                  unprivileged user of the SuperLink image, which reads the bind-mounted key
 #
-# Both private keys are 0600 (owner only) in a 0700 folder; ca.key is never mounted anywhere.
+# Both private keys are 0600 (owner only) in a 0700 folder from their first byte (this script runs
+# under umask 077; only the two certificates are opened up, to 0644); ca.key is never mounted anywhere.
 set -euo pipefail
+umask 077  # this script's own process: every file and folder it makes starts owner-only
 
 out="${1:-$(cd "$(dirname "$0")" && pwd)/certs}"
 san="${SUPERLINK_SAN:-DNS:superlink,DNS:localhost,IP:127.0.0.1}"

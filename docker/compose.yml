@@ -91,6 +91,10 @@ services:
 
   superexec-serverapp:
     <<: *superexec
+    # the only folders a submitted run config may name for the ServerApp to read or write
+    # (data-dir, categories, initial-model, resume-from, output-dir); docs/security.md
+    environment:
+      MTF_GRASP_SERVER_ROOT: /data:/results
     command:
       - --root-certificates
       - /certs/ca.crt

@@ -8,11 +8,13 @@
 #        OUT_DIR/supernode-<i>.pub  public key: registered on the SuperLink by the operator
 #                                   (flwr supernode register OUT_DIR/supernode-<i>.pub <connection>)
 #
-# FORCE=1 overwrites existing keys. Private keys are 0600 (owner only) in a 0700 folder;
+# FORCE=1 overwrites existing keys. Private keys are 0600 (owner only) in a 0700 folder from their
+# first byte (the script runs under umask 077; only the public keys are opened up, to 0644);
 # KEY_OWNER=user[:group] (chown, so as root) hands them to the user that runs flower-supernode,
 # e.g. KEY_OWNER=49999:49999 for the SuperNode container's unprivileged user, which reads the
 # bind-mounted key.
 set -euo pipefail
+umask 077  # this script's own process: every file and folder it makes starts owner-only
 
 out="${1:-$(cd "$(dirname "$0")" && pwd)/keys}"
 count="${2:-7}"

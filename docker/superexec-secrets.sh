@@ -8,14 +8,15 @@
 # Writes OUT_DIR/superexec-serverapp  SuperLink + superexec-serverapp
 #        OUT_DIR/superexec-<i>        supernode-<i> + superexec-<i>
 # 32 random bytes each, hex-encoded without a newline (Flower reads the file's exact bytes).
-# Files are 0600 in a 0700 folder; KEY_OWNER=user[:group] (chown, so as root) hands them to the
-# containers' user, e.g. 49999:49999. FORCE=1 replaces existing secrets.
+# Files are 0600 in a 0700 folder from their first byte (umask 077); KEY_OWNER=user[:group]
+# (chown, so as root) hands them to the containers' user, e.g. 49999:49999. FORCE=1 replaces
+# existing secrets.
 set -euo pipefail
 
 out="${1:-$(cd "$(dirname "$0")" && pwd)/secrets}"
 count="${2:-7}"
 command -v openssl >/dev/null || { echo "superexec-secrets.sh: openssl not found" >&2; exit 1; }
-mkdir -p "$out"
+(umask 077 && mkdir -p "$out")
 chmod 700 "$out"
 names=(superexec-serverapp)
 for ((i = 0; i < count; i++)); do names+=("superexec-$i"); done

@@ -41,6 +41,7 @@ from mtf_grasp_app.federation.robot import (
     select_device,
     train_robot,
 )
+from mtf_grasp_app.federation.roots import DATA_ROOT_KEY, check_robot_paths
 from mtf_grasp_app.settings import RunSettings, load_settings
 from strategies.protocol import (
     AGGREGATION,
@@ -86,6 +87,8 @@ def _prepare_torch() -> None:
 
 def _robot(context: Context) -> tuple[RunSettings, RobotData]:
     settings = load_settings(context.run_config, check_paths=False)
+    # the run config's data paths resolve under this robot's roots before anything opens them
+    check_robot_paths(settings, context.node_config, keys=("data-dir", "categories"))
     return settings, load_robot_data(settings, context.node_config)
 
 
@@ -163,7 +166,7 @@ def query(message: Message, context: Context) -> Message:
     if robot.partition_id >= 0:
         metrics["partition-id"] = robot.partition_id
     attributes = ConfigRecord({k: v for k, v in context.node_config.items()
-                               if isinstance(v, str) and k not in ("data-dir", "categories", "dataset")})
+                               if isinstance(v, str) and k not in ("data-dir", "categories", "dataset", DATA_ROOT_KEY)})
     return Message(RecordDict({METRICS_KEY: metrics, "attributes": attributes}), reply_to=message)
 
 
@@ -251,5 +254,6 @@ def final_model(message: Message, context: Context) -> Message:
         fault = fault_for(settings.inject_fault, partition_id, _round(message), FINAL_MODEL)
         if fault is not None:
             fault.before_reply()
+    check_robot_paths(settings, context.node_config, keys=("output-dir",))  # where it writes, without model-dir
     receipt = receive_final_model(message, settings, context.node_config, context.node_id)
     return Message(receipt, reply_to=message)

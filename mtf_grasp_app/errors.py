@@ -3,8 +3,8 @@
 Every layer raises these (the settings, the data readers, the model file, the commands); the
 command line (:func:`mtf_grasp_app.commands.main`) prints ``mtf-grasp COMMAND: MESSAGE`` for them
 and a traceback only for anything else, a bug, or with ``mtf-grasp --debug``. The message names the
-key, flag or file and says what to do. Each also derives from ``ValueError``, which is what the
-code raised before this module existed, so callers that catch ``ValueError`` keep working.
+key, flag or file and says what to do. Each also derives from ``ValueError``, so a caller that
+catches ``ValueError`` (as library code written for plain Python does) catches these too.
 
 This module imports nothing, so importing it loads nothing: the settings and the federation
 layer read :class:`ConfigError` from here without loading the data layer.

@@ -12,6 +12,7 @@ The global model starts from ``resume-from``'s checkpoint, else from ``initial-m
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ from mtf_grasp_app.federation.initial_model import InitialModel, load_initial_mo
 from mtf_grasp_app.federation.logs import use_flower_console
 from mtf_grasp_app.federation.results import RunRecorder, claim_run_folder, load_checkpoint
 from mtf_grasp_app.federation.robot import new_model
+from mtf_grasp_app.federation.roots import check_server_paths
 from mtf_grasp_app.federation.run import ServerRun, final_evaluation, preflight, run_mtf, run_vanilla
 from mtf_grasp_app.grasp.models import count_parameters
 from mtf_grasp_app.settings import RunSettings, load_settings
@@ -36,13 +38,28 @@ app = ServerApp()
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     """Run one federated experiment as the run config describes."""
-    settings = load_settings(context.run_config)
+    settings = preflight_settings(context.run_config)
     checkpoint = load_checkpoint(settings.resume_from) if settings.resume_from else None
     # a resume continues from its checkpoint; its results keep the record of where the run first started
     initial = load_initial_model(settings) if checkpoint is None else None
     # checked (resume config, no overwrite) and locked before anything is written into it
     with claim_run_folder(settings, checkpoint) as run_dir:
         _run(grid, settings, checkpoint, initial, run_dir)
+
+
+def preflight_settings(run_config: Mapping[str, object]) -> RunSettings:
+    """The run's settings, every path the server would open checked against the server's roots first.
+
+    The roots come first, so a path outside them is refused before anything looks for its file, and
+    not even whether it exists travels back to the submitter (:mod:`mtf_grasp_app.federation.roots`).
+
+    Raises
+    ------
+    ConfigError
+        Naming the key: an invalid value, a path outside the server's roots, a missing file.
+    """
+    check_server_paths(load_settings(run_config, check_paths=False))
+    return load_settings(run_config)
 
 
 def _initial_arrays(settings: RunSettings, checkpoint: dict[str, Any] | None,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,17 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     # SuperLink, SuperNodes or Ray cluster behind; as a KeyboardInterrupt, the test's ``with`` blocks
     # and fixtures stop them first, as on Ctrl-C.
     signal.signal(signal.SIGTERM, _interrupt)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _operator_roots() -> Iterator[None]:
+    # Every test is the operator of the machines it runs apps on, as `mtf-grasp simulate` is: the paths a
+    # run config names may lie anywhere (mtf_grasp_app/federation/roots.py). Session-wide, so module-scoped
+    # fixtures that run apps see it too; tests of the roots set their own with monkeypatch.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("MTF_GRASP_SERVER_ROOT", os.sep)
+        patch.setenv("MTF_GRASP_ROBOT_ROOT", os.sep)
+        yield
 
 
 def shared_data_dir() -> Path:

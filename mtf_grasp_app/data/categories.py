@@ -220,14 +220,14 @@ def read_cornell_z_txt(path: Path) -> dict[str, ZTxtEntry]:
         if len(fields) < 4:
             raise DataError(
                 f"{path}:{line_number}: expected '<image id> <object id> <description>"
-                f" <background id>', got {line.strip()!r}"
+                f" <background id>', got {len(fields)} field(s)"
             )
         image_token = fields[0].lower().removeprefix("pcd")
         if not image_token.isdigit():
-            raise DataError(f"{path}:{line_number}: image id {fields[0]!r} is not a number")
+            raise DataError(f"{path}:{line_number}: the image id (field 1) is not a number")
         if not fields[1].isdigit():
             raise DataError(
-                f"{path}:{line_number}: object id {fields[1]!r} is not a non-negative integer"
+                f"{path}:{line_number}: the object id (field 2) is not a non-negative integer"
             )
         entry = ZTxtEntry(
             sample_id=f"pcd{int(image_token):04d}",
@@ -242,8 +242,8 @@ def read_cornell_z_txt(path: Path) -> dict[str, ZTxtEntry]:
             continue
         if previous.object_id != entry.object_id:
             raise DataError(
-                f"{path}:{line_number}: image {entry.sample_id} has object id {entry.object_id},"
-                f" but line {previous.line_number} gives {previous.object_id}"
+                f"{path}:{line_number}: this line gives its image another object id than line"
+                f" {previous.line_number} does"
             )
         if previous.description != entry.description:
             n_conflicting_descriptions += 1
@@ -285,7 +285,7 @@ def _decode_text(path: Path, what: str) -> str:
     except UnicodeDecodeError as error:
         line = raw[: error.start].count(b"\n") + 1
         raise DataError(
-            f"{path}:{line}: {what} is not UTF-8 text (byte 0x{raw[error.start]:02x} at offset {error.start});"
+            f"{path}:{line}: {what} is not UTF-8 text (a byte at offset {error.start});"
             " save it as UTF-8"
         ) from None
 
@@ -336,11 +336,12 @@ def read_categories_csv(path: Path, allowed_classes: Iterable[str] | None = None
     mapping: dict[str, str] = {}
     for line_number, sample_id, category in rows:
         if allowed is not None and category not in allowed:
+            # the hint names one of the known classes; the file's own text is never quoted
             close = difflib.get_close_matches(category, sorted(allowed), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             origin = "" if scheme == "allowed" else f" (the file uses the {scheme} classes)"
             raise DataError(
-                f"{path}:{line_number}: unknown category {category!r}; expected one of"
+                f"{path}:{line_number}: unknown category (field 2); expected one of"
                 f" {', '.join(sorted(allowed))}{origin}{hint}"
             )
         mapping[sample_id] = category
@@ -362,7 +363,7 @@ def _category_rows(path: Path) -> list[tuple[int, str, str]]:
         if not header_seen:
             if [f.lower() for f in fields] != ["sample_id", "category"]:
                 raise DataError(
-                    f"{path}:{line_number}: header must be 'sample_id,category', got {','.join(row)!r}"
+                    f"{path}:{line_number}: the first line must be the header 'sample_id,category'"
                 )
             header_seen = True
             continue
@@ -374,7 +375,7 @@ def _category_rows(path: Path) -> list[tuple[int, str, str]]:
             raise DataError(f"{path}:{line_number}: empty {empty}")
         if sample_id in first_line:
             raise DataError(
-                f"{path}:{line_number}: duplicate sample_id {sample_id!r} (first on line {first_line[sample_id]})"
+                f"{path}:{line_number}: duplicate sample_id (first on line {first_line[sample_id]})"
             )
         first_line[sample_id] = line_number
         rows.append((line_number, sample_id, normalise_category(category)))

@@ -72,12 +72,12 @@ def read_rectangles(path: Path, image_shape: tuple[int, int] | None = None) -> t
         if not parts:
             continue
         if len(parts) != 2:
-            raise DataError(f"{path}:{line_number}: expected 'x y', got {line.strip()!r}")
+            raise DataError(f"{path}:{line_number}: expected 'x y', got {len(parts)} field(s)")
         try:
             x, y = float(parts[0]), float(parts[1])
         except ValueError:
             raise DataError(
-                f"{path}:{line_number}: expected two numbers 'x y', got {line.strip()!r}"
+                f"{path}:{line_number}: expected two numbers 'x y', got a field that is not a number"
             ) from None
         points.append((x, y))
         line_numbers.append(line_number)

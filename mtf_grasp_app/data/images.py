@@ -238,7 +238,7 @@ def _read_pcd_header(path: Path, lines: list[str]) -> tuple[list[str], int]:
     missing_fields = [name for name in ("x", "y", "z", "index") if name not in fields]
     if missing_fields:
         raise DataError(
-            f"{path}: FIELDS line lacks {', '.join(missing_fields)} (has {' '.join(fields)})"
+            f"{path}: FIELDS line lacks {', '.join(missing_fields)} (it names {len(fields)} field(s))"
         )
     return fields, data_start
 
@@ -278,7 +278,7 @@ def _project_points(
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
         raise DataError(
-            f"{path}: point {first + 1} has index {index[first]!r}, outside a {rows}x{cols} image"
+            f"{path}: point {first + 1} has an index outside a {rows}x{cols} image"
         )
     depth = np.zeros(rows * cols, dtype=np.float32)
     distance = np.sqrt(np.sum(xyz * xyz, axis=1)) / 1000.0  # millimetres -> metres
@@ -298,7 +298,8 @@ def _raise_first_bad_pcd_line(path: Path, lines: list[str], data_start: int, n_f
             parts = []
         if len(parts) != n_fields:
             raise DataError(
-                f"{path}:{data_start + offset + 1}: expected {n_fields} numbers, got {line.strip()!r}"
+                f"{path}:{data_start + offset + 1}: expected {n_fields} numbers, got {len(line.split())} field(s)"
+                f"{'' if parts else ', not all numbers'}"
             )
     raise DataError(f"{path}: malformed point data")  # pragma: no cover - the loop always finds one
 

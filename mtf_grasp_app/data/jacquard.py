@@ -87,9 +87,11 @@ def read_jacquard_grasps(path: Path, image_shape: tuple[int, int] | None = None)
         except ValueError:
             values = []
         if len(values) != 5 or not all(math.isfinite(v) for v in values):
+            # what is wrong, never the line itself (a message may travel to whoever submitted the run)
+            problem = (f"{len(fields)} field(s)" if len(fields) != 5 else
+                       "a field that is not a number" if not values else "a number that is not finite")
             raise DataError(
-                f"{path}:{line_number}: expected 'x;y;theta_deg;opening;jaw' (5 finite numbers),"
-                f" got {line.strip()!r}"
+                f"{path}:{line_number}: expected 'x;y;theta_deg;opening;jaw' (5 finite numbers), got {problem}"
             )
         corners.append(jacquard_line_to_grasp(*values).corners())
         line_numbers.append(line_number)

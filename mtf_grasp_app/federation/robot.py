@@ -129,7 +129,7 @@ def load_robot_data(settings: RunSettings, node_config: Mapping[str, object]) ->
     if "partition-id" not in node_config or "num-partitions" not in node_config:
         raise ValueError(
             "node config needs either 'data-dir' or 'partition-id' and 'num-partitions', "
-            f"got {dict(node_config)}"
+            f"got the keys {', '.join(sorted(node_config)) or 'none'}"  # keys only: the reply reaches the server
         )
     partition_id, num_robots = int(node_config["partition-id"]), int(node_config["num-partitions"])
     if not 0 <= partition_id < num_robots:

@@ -35,7 +35,6 @@ from __future__ import annotations
 import logging
 import os
 import pickle
-import re
 import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -145,17 +144,17 @@ def load_torch_file(path: str | Path, what: str) -> Any:
         # a text file such as a JSON one is no pickle at all: its first byte is an unknown opcode
         if "unsupported operand" in str(error).lower():
             raise DataError(f"{path}: not a readable {what}, not a torch file") from None
+        # torch's own messages quote the file (a byte, a pickled global's name): never repeated here,
+        # since this message may travel to whoever submitted the run
         if "weights only load failed" in str(error).lower():
-            found = re.search(r"GLOBAL ([\w.]+)", str(error))
-            culprit = f" ({found.group(1)})" if found else ""
             raise DataError(
-                f"{path}: refused: it holds Python objects{culprit} that a safe (weights_only) load "
+                f"{path}: refused: it holds Python objects that a safe (weights_only) load "
                 f"does not run; an mtf-grasp {what} holds only tensors and plain values"
             ) from None
-        raise DataError(f"{path}: not a readable {what}, corrupt or not a torch file ({error})") from error
+        raise DataError(f"{path}: not a readable {what}, corrupt or not a torch file") from None
     except _UNREADABLE as error:
-        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise DataError(f"{path}: not a readable {what}, truncated or not a torch file ({reason})") from error
+        raise DataError(f"{path}: not a readable {what}, truncated or not a torch file "
+                        f"({type(error).__name__})") from None
 
 
 def _plain(name: str, values: Mapping[str, object]) -> None:
@@ -274,7 +273,7 @@ def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
         A corrupt or foreign file, an unknown model name, or weights that do not fit the model;
         every message names the file.
     """
-    from mtf_grasp_app.grasp.models import build_model
+    from mtf_grasp_app.grasp.models import MODEL_NAMES, build_model
 
     path = Path(path).expanduser()
     if path.is_dir():
@@ -282,14 +281,16 @@ def load_model(path: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     payload = _read_model_payload(path)
     standardise_input = payload.get(_STANDARDISE_INPUT, False)
     if not isinstance(standardise_input, bool):
-        raise DataError(f"{path}: {_STANDARDISE_INPUT} must be true or false, got {standardise_input!r}")
-    try:
-        model = build_model(str(payload["model"]), standardise_input=standardise_input)
-    except ValueError as error:
-        raise DataError(f"{path}: {error}") from error
+        raise DataError(f"{path}: {_STANDARDISE_INPUT} must be true or false, got a {type(standardise_input).__name__}")
+    # what the file holds (its model name, its weights' names) is not quoted: the message may travel
+    # to whoever submitted the run
+    if payload["model"] not in MODEL_NAMES:
+        raise DataError(f"{path}: names a model this mtf-grasp does not have (it has {', '.join(MODEL_NAMES)})")
+    model = build_model(str(payload["model"]), standardise_input=standardise_input)
     try:
         model.load_state_dict(payload["state_dict"])
-    except RuntimeError as error:
-        raise DataError(f"{path}: weights do not fit model {payload['model']!r}: {error}") from error
+    except RuntimeError:
+        raise DataError(f"{path}: its weights do not fit the network it names ({payload['model']}): other "
+                        "layers or shapes; it was not written by save_model") from None
     model.eval()
     return model, {k: v for k, v in payload.items() if k != "state_dict"}

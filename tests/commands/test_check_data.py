@@ -56,7 +56,7 @@ def test_every_broken_file_is_named_with_its_line(real_cornell_dir: Path, tmp_pa
     code, lines = _check(capsys, str(folder), "--dataset", "folder")
     assert code == 2
     assert lines[:3] == [
-        f"{rectangles}:3: expected two numbers 'x y', got '301.5 abc'",
+        f"{rectangles}:3: expected two numbers 'x y', got a field that is not a number",
         f"{folder / f'{no_depth}_rgb.png'}: sample {no_depth}: no depth file beside {folder / f'{no_depth}_rgb.png'} "
         f"(one of {no_depth}_depth.png, {no_depth}_depth.tiff, {no_depth}_depth.tif, {no_depth}_depth.npy)",
         f"{folder / f'{small_depth}_depth.png'}: depth is 320x240 but its RGB image {small_depth}_rgb.png is 640x480",

@@ -38,21 +38,21 @@ def test_a_misspelt_class_in_a_paper_class_file_is_refused_with_file_line_and_hi
     with pytest.raises(ValueError) as caught:
         read_categories_csv(path)
     message = str(caught.value)
-    assert message.startswith(f"{path}:4: unknown category 'tool'; expected one of bathroom items")
+    assert message.startswith(f"{path}:4: unknown category (field 2); expected one of bathroom items")
     assert "a paper class on line 2" in message and "did you mean 'tools'?" in message
 
 
 def test_a_file_of_its_own_classes_accepts_any_name(tmp_path):
     path = write_csv(tmp_path / "c.csv", "a,Mugs\nb,toys\nc,mugs\n")
     assert read_categories_csv(path) == {"a": "mugs", "b": "toys", "c": "mugs"}
-    with pytest.raises(ValueError, match=r"c\.csv:2: unknown category 'mugs'"):
+    with pytest.raises(ValueError, match=r"c\.csv:2: unknown category \(field 2\)"):
         read_categories_csv(path, allowed_classes=PAPER_CLASSES)
 
 
 def test_a_non_utf8_categories_file_names_the_file_and_line(tmp_path):
     path = tmp_path / "latin1.csv"
     path.write_bytes("sample_id,category\npcd0100,tools\npcd0101,caf\xe9\n".encode("latin-1"))
-    with pytest.raises(ValueError, match=r"latin1\.csv:3: categories file is not UTF-8 text \(byte 0xe9"):
+    with pytest.raises(ValueError, match=r"latin1\.csv:3: categories file is not UTF-8 text \(a byte at offset 44\)"):
         read_categories_csv(path)
 
 
@@ -161,5 +161,5 @@ def test_the_server_blames_a_malformed_z_txt_on_the_categories_key(tiny_syntheti
     grid = LocalGrid(client_app, node_configs(), config)
     with pytest.raises(ConfigError) as caught:
         serve(config, grid)
-    assert caught.value.key == "categories" and f"{z_txt}:2: object id 'x'" in str(caught.value)
+    assert caught.value.key == "categories" and f"{z_txt}:2: the object id (field 2)" in str(caught.value)
     assert grid.delivered == []

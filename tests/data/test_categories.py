@@ -97,9 +97,9 @@ def test_read_z_txt(tmp_path: Path) -> None:
     ("content", "message"),
     [
         ("0100 0 shoe\n", r"z\.txt:1: expected '<image id> <object id>"),
-        ("0100 0 shoe 2\nabc 0 shoe 2\n", r"z\.txt:2: image id 'abc' is not a number"),
-        ("0100 x shoe 2\n", r"z\.txt:1: object id 'x'"),
-        ("0100 0 shoe 2\n\n0100 3 shoe 2\n", r"z\.txt:3: image pcd0100 has object id 3, but line 1 gives 0"),
+        ("0100 0 shoe 2\nabc 0 shoe 2\n", r"z\.txt:2: the image id \(field 1\) is not a number"),
+        ("0100 x shoe 2\n", r"z\.txt:1: the object id \(field 2\) is not a non-negative integer"),
+        ("0100 0 shoe 2\n\n0100 3 shoe 2\n", r"z\.txt:3: this line gives its image another object id than line 1 does"),
     ],
 )
 def test_malformed_z_txt(tmp_path: Path, content: str, message: str) -> None:
@@ -129,10 +129,10 @@ def test_categories_csv_round_trip(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("content", "message"),
     [
-        ("id,category\npcd0100,tools\n", r"cats\.csv:1: header must be 'sample_id,category'"),
+        ("id,category\npcd0100,tools\n", r"cats\.csv:1: the first line must be the header 'sample_id,category'"),
         (
             "sample_id,category\npcd0100,tools\npcd0100,eatery\n",
-            r"cats\.csv:3: duplicate sample_id 'pcd0100' \(first on line 2\)",
+            r"cats\.csv:3: duplicate sample_id \(first on line 2\)",
         ),
         ("sample_id,category\npcd0100,\n", r"cats\.csv:2: empty category"),
         ("sample_id,category\n,tools\n", r"cats\.csv:2: empty sample_id"),
@@ -151,7 +151,7 @@ def test_categories_csv_unknown_class(tmp_path: Path) -> None:
     path = tmp_path / "cats.csv"
     path.write_text("sample_id,category\npcd0100,tool\n")
     assert read_categories_csv(path) == {"pcd0100": "tool"}
-    with pytest.raises(ValueError, match=r"cats\.csv:2: unknown category 'tool'"):
+    with pytest.raises(ValueError, match=r"cats\.csv:2: unknown category \(field 2\)"):
         read_categories_csv(path, allowed_classes=PAPER_CLASSES)
 
 

@@ -131,10 +131,10 @@ def test_other_formats_unknown_models_and_mismatched_weights_are_refused(tmp_pat
     with pytest.raises(ValueError, match="future.pt: model file format 99, this mtf-grasp reads 1 and 2"):
         load_model(tmp_path / "future.pt")
     save_model(tmp_path / "unknown.pt", state, _config("resnet", 96), input_crop_size=None)
-    with pytest.raises(ValueError, match="unknown.pt: unknown model 'resnet'"):
+    with pytest.raises(ValueError, match="unknown.pt: names a model this mtf-grasp does not have"):
         load_model(tmp_path / "unknown.pt")
     save_model(tmp_path / "wrong.pt", state, _config("grconvnet", 96), input_crop_size=None)
-    with pytest.raises(ValueError, match="wrong.pt: weights do not fit model 'grconvnet'"):
+    with pytest.raises(ValueError, match=r"wrong.pt: its weights do not fit the network it names \(grconvnet\)"):
         load_model(tmp_path / "wrong.pt")
 
 
@@ -143,12 +143,14 @@ def test_a_file_with_a_pickled_callable_is_refused_and_the_callable_never_runs(t
     payload = {"format": MODEL_FORMAT, "model": "ggcnn", "image_size": 96, "crop_size": 224,
                "state_dict": build_model("ggcnn").state_dict(), "note": _WritesAMarker(marker)}
     torch.save(payload, tmp_path / "evil.pt")
-    with pytest.raises(ValueError, match=r"evil.pt: refused: it holds Python objects \(.*open\)"):
+    with pytest.raises(ValueError, match=r"evil.pt: refused: it holds Python objects that a safe"):
         load_model(tmp_path / "evil.pt")
     assert not marker.exists()
     torch.save({"run": os.system}, tmp_path / "system.pt")
-    with pytest.raises(ValueError, match=r"system.pt: refused.*system"):
+    with pytest.raises(ValueError, match=r"system.pt: refused") as caught:
         load_torch_file(tmp_path / "system.pt", "checkpoint")
+    # what the file holds is not quoted (the message may reach whoever submitted the run)
+    assert "system" not in str(caught.value).replace(str(tmp_path / "system.pt"), "")
 
 
 def test_metadata_must_be_plain_values_and_sizes_positive(tmp_path: Path) -> None:
