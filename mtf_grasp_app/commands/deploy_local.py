@@ -53,8 +53,8 @@ from mtf_grasp_app.commands.run_folders import fix_run_folder, recording_the_end
 from mtf_grasp_app.errors import ArgumentError
 
 __all__ = ["CERTS_SCRIPT", "ISOLATIONS", "TlsFiles", "NodeKey", "make_certificates", "make_node_keys",
-           "robot_node_configs", "LocalDeployment", "processes_of", "deploy_local", "configure_parser", "run",
-           "IN_MEMORY_DATABASE"]
+           "write_new_file", "robot_node_configs", "LocalDeployment", "processes_of", "deploy_local",
+           "configure_parser", "run", "IN_MEMORY_DATABASE"]
 
 CERTS_SCRIPT = APP_DIR / "docker" / "certs.sh"
 ISOLATIONS = ("subprocess", "process")
@@ -106,27 +106,40 @@ class NodeKey:
     public_key: Path
 
 
+def write_new_file(path: Path, data: bytes, mode: int = 0o600) -> None:
+    """Write ``path`` as a new file with ``mode`` from its first byte (default 0600: owner only).
+
+    A file already at ``path`` is removed first: its mode, and whoever holds it open, are not this
+    file's. ``mode`` is exact: a permissive umask (``umask 000``) widens nothing.
+    """
+    path.unlink(missing_ok=True)
+    descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
+    os.fchmod(descriptor, mode)  # a strict umask narrows the mode os.open sets; this is the one asked for
+    with os.fdopen(descriptor, "wb") as handle:
+        handle.write(data)
+
+
 def make_node_keys(out_dir: Path, names: Sequence[str]) -> list[NodeKey]:
     """One EC P-384 key pair per name, as ``ssh-keygen -t ecdsa -b 384 -N ""`` makes them.
 
     The private key goes to ``--auth-supernode-private-key``, the public key to
-    ``flwr supernode register``.
+    ``flwr supernode register``. Private keys are 0600 from their first byte, in a 0700 folder.
     """
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric import ec
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    out_dir.chmod(0o700)  # a folder that was there already
     keys = []
     for name in names:
         private = ec.generate_private_key(ec.SECP384R1())
         private_path, public_path = out_dir / name, out_dir / f"{name}.pub"
-        private_path.write_bytes(private.private_bytes(serialization.Encoding.PEM,
-                                                       serialization.PrivateFormat.OpenSSH,
-                                                       serialization.NoEncryption()))
-        private_path.chmod(0o600)
+        write_new_file(private_path, private.private_bytes(serialization.Encoding.PEM,
+                                                           serialization.PrivateFormat.OpenSSH,
+                                                           serialization.NoEncryption()))
         public = private.public_key().public_bytes(serialization.Encoding.OpenSSH,
                                                    serialization.PublicFormat.OpenSSH)
-        public_path.write_bytes(public + f" {name}\n".encode())
+        write_new_file(public_path, public + f" {name}\n".encode(), mode=0o644)  # readable, never writable
         keys.append(NodeKey(private_path, public_path))
     return keys
 
@@ -341,6 +354,7 @@ def deploy_local(run_config: Mapping[str, object], node_configs: Sequence[Mappin
     with stop_on_signals(), recording_the_end(run_dir) as outcome:
         with LocalDeployment(work_dir, node_configs, tls, node_auth, isolation, superexec_poll_interval,
                              database=database) as deployment:
+            deployment.processes.watch_run_folder(run_dir)  # marked interrupted should this process be killed
             run_id, status = deployment.run(run_config)
         outcome["status"] = status
     log(logging.INFO, "Run %d ended %s (logs in %s; results in %s)", run_id, status, work_dir, run_dir)

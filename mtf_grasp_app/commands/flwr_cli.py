@@ -28,6 +28,7 @@ from pathlib import Path
 from flwr.common import log
 
 from mtf_grasp_app.commands.processes import config_arg, signal_group
+from mtf_grasp_app.federation.roots import ROBOT_ROOT_ENV, SERVER_ROOT_ENV
 
 __all__ = ["APP_DIR", "CONNECTION", "WATCH_INTERVAL", "FlowerRunError", "flower_env", "flwr_run", "run_status",
            "write_connection"]
@@ -66,6 +67,11 @@ def flower_env(home: Path, base: Mapping[str, str] | None = None) -> dict[str, s
         "RAY_TMPDIR": env.get("RAY_TMPDIR", str(ray_tmp)),
         "PYTHONUNBUFFERED": "1",
     })
+    # The processes started here (SuperLink, SuperNodes, their ServerApp and ClientApps) run on this
+    # machine for its operator's own run: every path the operator can read is fair game (roots: /).
+    # A variable the operator set is kept. A remote SuperLink's apps never see this environment.
+    for variable in (SERVER_ROOT_ENV, ROBOT_ROOT_ENV):
+        env.setdefault(variable, os.sep)
     return env
 
 
