@@ -6,8 +6,10 @@ session of its own with its log in a file, and stops them, their groups and thei
 ``FLWR_HOME`` (the SuperLink, the SuperExec it starts, ``flwr-simulation``, Ray's raylet, GCS and
 workers, ``flwr-clientapp``) is found in ``/proc`` (:func:`processes_of`) and stopped too
 (:func:`stop_processes_of`), also when the command gets SIGTERM, SIGINT or SIGHUP
-(:func:`stop_on_signals` turns them into :class:`Interrupted`). :meth:`FlowerProcesses.dead` says
-at once when a process a run cannot go on without has died.
+(:func:`stop_on_signals` turns them into :class:`Interrupted`). A command killed outright
+(SIGKILL) runs no cleanup: the watchdog :class:`FlowerProcesses` starts with its first process
+(:mod:`.watchdog`) then stops them and marks the run ``interrupted``.
+:meth:`FlowerProcesses.dead` says at once when a process a run cannot go on without has died.
 """
 
 from __future__ import annotations
@@ -19,9 +21,10 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 from flwr.common import log
@@ -33,6 +36,9 @@ __all__ = ["STOP_SIGNALS", "FlowerProcesses", "Interrupted", "cleaning_up", "con
 
 #: Signals that stop a command and everything it started.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+#: The watchdog's stdin (:mod:`.watchdog`): a line naming a run folder, and the line that lets it go.
+WATCHDOG_RUN_DIR = "run-dir "
+WATCHDOG_DONE = "done"
 
 
 class Interrupted(KeyboardInterrupt):
@@ -154,14 +160,21 @@ class FlowerProcesses:
         self.essential: set[str] = set()
         # Flower children (``--parent-pid``) of essential processes, once seen: pid -> description
         self._essential_children: dict[int, str] = {}
+        # the watchdog (:mod:`.watchdog`) and the write end of its stdin, while one watches this FLWR_HOME
+        self._watchdog: tuple[subprocess.Popen, int] | None = None
+        self._run_dirs: list[Path] = []
 
     def start(self, name: str, command: Sequence[str], wait_port: int | None = None, timeout: float = 60,
               essential: bool = False) -> subprocess.Popen:
         """Start ``command`` (logging to ``log_dir/name.log``); optionally wait for its port.
 
+        The first start with a ``FLWR_HOME`` in the environment starts the watchdog
+        (:mod:`.watchdog`) that stops every process of that home should this process die.
+
         ``essential``: the run fails (:meth:`dead`) when this process, or a Flower process it
         starts with ``--parent-pid`` (the SuperLink's SuperExec), exits.
         """
+        self._start_watchdog()
         log_path = self.log_dir / f"{name}.log"
         handle = open(log_path, "w")  # noqa: SIM115 - kept open for the process's lifetime
         process = subprocess.Popen(list(command), stdout=handle, stderr=subprocess.STDOUT, env=self.env,
@@ -172,6 +185,49 @@ class FlowerProcesses:
         if wait_port is not None:
             _wait_for_port(wait_port, timeout, process, log_path)
         return process
+
+    def _start_watchdog(self) -> None:
+        """Start the watchdog that stops this FLWR_HOME's processes should this process die (once)."""
+        if self._watchdog is not None or "FLWR_HOME" not in self.env:
+            return
+        read_end, write_end = os.pipe()  # both close-on-exec: no other child holds the write end open
+        env = {k: v for k, v in self.env.items() if k != "FLWR_HOME"}  # not a process of the run itself
+        with open(self.log_dir / "watchdog.log", "w") as log_file:
+            watchdog = subprocess.Popen([sys.executable, "-m", "mtf_grasp_app.commands.watchdog",
+                                         self.env["FLWR_HOME"]], stdin=read_end, stdout=log_file,
+                                        stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        os.close(read_end)
+        self._watchdog = (watchdog, write_end)
+        for run_dir in self._run_dirs:
+            self._tell_watchdog(f"{WATCHDOG_RUN_DIR}{run_dir}")
+
+    def _tell_watchdog(self, line: str) -> None:
+        if self._watchdog is not None:
+            with contextlib.suppress(OSError):  # a watchdog that is gone cannot be told
+                os.write(self._watchdog[1], f"{line}\n".encode())
+
+    def _release_watchdog(self) -> None:
+        """Tell the watchdog that everything is stopped, and let it exit."""
+        if self._watchdog is None:
+            return
+        watchdog, write_end = self._watchdog
+        self._tell_watchdog(WATCHDOG_DONE)
+        os.close(write_end)
+        self._watchdog = None
+        try:
+            watchdog.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            watchdog.kill()
+            watchdog.wait()
+
+    def watch_run_folder(self, run_dir: Path) -> None:
+        """Have ``run_dir``'s results.json marked ``interrupted`` should this process die mid-run.
+
+        The watchdog does it (:mod:`.watchdog`), after stopping the run's processes; it also
+        drops the run folder's stale lock, so that ``resume-from`` continues the run.
+        """
+        self._run_dirs.append(Path(run_dir))
+        self._tell_watchdog(f"{WATCHDOG_RUN_DIR}{run_dir}")
 
     def dead(self) -> str | None:
         """Why the run cannot go on (an essential process exited), or None while all live."""
@@ -230,6 +286,10 @@ class FlowerProcesses:
         ClientApps).
         """
         with cleaning_up():
+            home = Path(self.env["FLWR_HOME"]) if name is None and "FLWR_HOME" in self.env else None
+            # before anything is stopped: processes that exit by themselves once their parent is gone
+            # (flwr-simulation after its SuperExec) are then waited for too, see stop_processes_of
+            known = processes_of(home) if home is not None else []
             for pname, process in list(self.processes):
                 if name is not None and pname != name:
                     continue
@@ -248,8 +308,10 @@ class FlowerProcesses:
                 except subprocess.TimeoutExpired:
                     pass
                 self.processes.remove((pname, process))
-            if name is None and "FLWR_HOME" in self.env:
-                stop_processes_of(Path(self.env["FLWR_HOME"]), timeout)
+            if home is not None:
+                stop_processes_of(home, timeout, known)
+            if name is None:
+                self._release_watchdog()
 
     def __enter__(self) -> FlowerProcesses:
         return self
@@ -279,40 +341,73 @@ def processes_of(home: Path) -> list[int]:
     return found
 
 
-def stop_processes_of(home: Path, timeout: float = 15) -> list[int]:
-    """SIGTERM every process of :func:`processes_of`, SIGKILL those left after ``timeout`` s.
+def stop_processes_of(home: Path, timeout: float = 15, known: Iterable[int] = ()) -> list[int]:
+    """SIGTERM every process of :func:`processes_of` (and ``known``), SIGKILL those left after ``timeout`` s.
 
     It scans again while it waits and sends SIGTERM to every process it finds for the first time
     (one started meanwhile, such as a ClientApp a SuperExec was launching), and it scans a second
     time before it trusts an empty scan: a process inside ``exec`` reads an empty environment for a
     moment, so one scan can miss it.
 
+    A scan is not enough to know that a process is gone: an exiting process frees its memory, and
+    with it the environment a scan reads, before it closes its files, so for a moment it holds a
+    run folder's lock while no scan finds it. Every process seen once (in a scan, or in ``known``:
+    those found before anything was stopped, some of which then exit by themselves) is therefore
+    waited for by PID until it has exited, its start time telling it from a later process with
+    the same PID.
+
     Returns the PIDs that had to be killed, once they are gone (a killed process can take a moment
     to be torn down, and a caller checking right after must not find it running).
     """
     deadline = time.monotonic() + timeout
+    seen: dict[int, str] = {}  # pid -> start time, of every process of this home seen
     terminated: set[int] = set()
-    left = processes_of(home)
+
+    def note(pids: Iterable[int]) -> None:
+        for pid in pids:
+            if pid not in seen and (started := _start_time(pid)) is not None:
+                seen[pid] = started
+
+    note(known)
     scans_found_none = 0
-    while time.monotonic() < deadline:
-        for pid in set(left) - terminated:
+    while True:
+        found = processes_of(home)
+        note(found)
+        alive = [pid for pid, started in seen.items() if _running(pid, started)]
+        for pid in set(alive) - terminated:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.kill(pid, signal.SIGTERM)
             terminated.add(pid)
-        scans_found_none = 0 if left else scans_found_none + 1
-        if scans_found_none == 2:
+        scans_found_none = 0 if found or alive else scans_found_none + 1
+        if scans_found_none == 2 or time.monotonic() >= deadline:
             break
-        time.sleep(0.05 if not left else 0.3)
-        left = processes_of(home)
+        time.sleep(0.05 if not alive else 0.3)
+    left = [pid for pid, started in seen.items() if _running(pid, started)]
+    names = ", ".join(f"{_command_name(pid)} ({pid})" for pid in left)
     for pid in left:
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.kill(pid, signal.SIGKILL)
     if left:
-        log(logging.WARNING, "Killed %d process(es) of %s that ignored SIGTERM for %.0fs", len(left), home, timeout)
-        deadline = time.monotonic() + 5
-        while any(pid_alive(pid) for pid in left) and time.monotonic() < deadline:
+        log(logging.WARNING, "Killed %d process(es) of %s that ignored SIGTERM for %.0fs: %s", len(left), home,
+            timeout, names)
+        # SIGKILL always ends a process, but tearing down a large one on a busy machine takes a while
+        deadline = time.monotonic() + 60
+        while any(_running(pid, seen[pid]) for pid in left) and time.monotonic() < deadline:
             time.sleep(0.05)
     return left
+
+
+def _start_time(pid: int) -> str | None:
+    """When process ``pid`` started (clock ticks after boot, from ``/proc/PID/stat``), None when it is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def _running(pid: int, started: str) -> bool:
+    """Whether the process that was ``pid`` when it had start time ``started`` has not exited yet."""
+    return _start_time(pid) == started and pid_alive(pid)
 
 
 def _command_name(pid: int) -> str:

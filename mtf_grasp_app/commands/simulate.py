@@ -3,6 +3,8 @@
 SIGTERM, SIGINT or SIGHUP stop every process the command started (the SuperLink, its SuperExec,
 ``flwr-simulation``, Ray's processes) and mark the run's results.json ``interrupted``; the exit
 status is then 128 + the signal number.
+A SIGKILL, which the command cannot catch, does the same through its watchdog
+(:mod:`.watchdog`).
 
 ``--ray-address HOST:PORT`` (or ``RAY_ADDRESS``) runs the robots on an existing Ray cluster
 instead of a Ray instance of the command's own (docs/ray-cluster.md); the cluster itself is
@@ -80,6 +82,7 @@ def simulate(run_config: Mapping[str, object], num_robots: int = 7,
     write_connection(home, f"127.0.0.1:{port}")
     with stop_on_signals(), recording_the_end(run_dir) as outcome:
         with FlowerProcesses(env, work_dir) as processes:
+            processes.watch_run_folder(run_dir)  # marked interrupted should this process be killed
             processes.superlink(port, simulation=True)
             federation: dict[str, object] = {"num-supernodes": num_robots,
                                              "client-resources-num-cpus": cpus_per_robot}

@@ -4,12 +4,18 @@
 their own; a SIGTERM (``timeout 50 mtf-grasp simulate …``) or SIGINT (Ctrl-C) mid-run must leave no
 process behind (none carrying the run's FLWR_HOME, none under its RAY_TMPDIR) and a results.json
 that says ``interrupted``. A deployment whose SuperExec dies is a clear failure at once.
+
+A SIGKILL, which the command cannot catch, leaves no process either (its watchdog stops them), the
+run ``interrupted`` and its folder free for ``resume-from``. SIGTERM at seeded moments of a short
+run (6 in the suite, ``MTF_GRASP_SIGTERM_MOMENTS`` more), from the command's start-up to after its end,
+always leaves ``interrupted`` (or ``completed``) and no lock.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
 import shutil
 import signal
 import subprocess
@@ -24,6 +30,7 @@ import pytest
 from mtf_grasp_app.commands.deploy_local import deploy_local, robot_node_configs
 from mtf_grasp_app.commands.flwr_cli import FlowerRunError
 from mtf_grasp_app.commands.processes import _children_by_parent_flag, processes_of
+from mtf_grasp_app.federation.processes import pid_alive
 
 pytestmark = pytest.mark.slow
 
@@ -155,3 +162,170 @@ def test_a_deployment_whose_superexec_dies_fails_at_once(tiny_synthetic, tmp_pat
     # the ServerApp (killed with its SuperExec's children, or still waiting) never said so itself
     assert res["status"] in ("failed", "interrupted"), res["status"]
     print(f"dead SuperExec reported {time.monotonic() - started:.1f}s after the run started")
+
+
+# ---------------------------------------------------------------- SIGKILL: the watchdog stops everything
+
+SHORT = 'top-epochs=1 low-epochs=1 image-size=32 evaluate-robots=false'
+GONE_TIMEOUT = 90.0  # seconds for a killed command's processes to be gone, on a loaded 2-core machine
+
+
+def processes_of_the_run(work_dir: Path, ray_tmpdir: Path) -> list[str]:
+    """Every live process of a run: carrying its FLWR_HOME, or naming its work folder or Ray folder.
+
+    The watchdog names the run's FLWR_HOME (inside ``work_dir``) on its command line.
+    """
+    home = work_dir / "flwr-home"
+    return [f"pid {pid}" for pid in processes_of(home)] + processes_under(ray_tmpdir) + processes_under(work_dir)
+
+
+def kill_and_check(command: subprocess.Popen, work_dir: Path, ray_tmpdir: Path, run_dir: Path) -> float:
+    """SIGKILL the command alone, as ``kill -9`` or the OOM killer would; check what it leaves.
+
+    Returns the seconds until the last process of the run was gone.
+    """
+    before = processes_of(work_dir / "flwr-home")
+    assert before  # the SuperLink, its SuperExec, flwr-simulation or the SuperNodes, Ray's processes
+    started = time.monotonic()
+    os.kill(command.pid, signal.SIGKILL)
+    assert command.wait(timeout=30) == -signal.SIGKILL
+    deadline = started + GONE_TIMEOUT
+    while processes_of_the_run(work_dir, ray_tmpdir) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    seconds = time.monotonic() - started
+    assert processes_of_the_run(work_dir, ray_tmpdir) == [], [p.read_text() for p in work_dir.rglob("watchdog.log")]
+    assert not any(pid_alive(pid) for pid in before)
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["status"] == "interrupted" and res["rounds"], res["status"]
+    assert not (run_dir / ".lock").exists()
+    return seconds
+
+
+def resume(command_args: list[str], run_dir: Path, tmp_path: Path, ray_tmpdir: Path) -> dict:
+    """Run ``command_args`` with ``resume-from`` the run folder to its end; its results."""
+    log_path = tmp_path / "resume.log"
+    command = mtf_grasp(command_args, ray_tmpdir, log_path)
+    try:
+        returncode = command.wait(timeout=START_TIMEOUT)
+    finally:
+        if command.poll() is None:
+            os.killpg(command.pid, signal.SIGKILL)
+    assert returncode == 0, log_path.read_text()[-3000:]
+    assert "RunFolderBusy" not in log_path.read_text()
+    return json.loads((run_dir / "results.json").read_text())
+
+
+def wait_for_checkpoint(run_dir: Path, command: subprocess.Popen) -> None:
+    """Round 1 recorded and its checkpoint written (the checkpoint comes right after results.json)."""
+    wait_for_round(run_dir / "results.json", command)
+    deadline = time.monotonic() + 60
+    while not (run_dir / "checkpoint.pt").is_file() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert (run_dir / "checkpoint.pt").is_file()
+    time.sleep(1.0)  # the checkpoint's write is atomic (a rename): done once it is there
+
+
+def test_sigkill_to_simulate_leaves_no_process_and_the_run_resumes(tiny_synthetic, tmp_path, ray_tmpdir):
+    out, work_dir = tmp_path / "out", tmp_path / "flower"
+    run_dir = out / "cut"
+    config = f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1 num-server-rounds=2'
+    command = mtf_grasp(["simulate", "--num-robots", "3", "--work-dir", str(work_dir), "--run-config",
+                         f'{config} run-name="cut"'], ray_tmpdir, tmp_path / "command.log")
+    try:
+        wait_for_checkpoint(run_dir, command)
+        seconds = kill_and_check(command, work_dir, ray_tmpdir, run_dir)
+    finally:
+        if command.poll() is None:
+            os.killpg(command.pid, signal.SIGKILL)
+    res = resume(["simulate", "--num-robots", "3", "--work-dir", str(tmp_path / "flower-resumed"), "--run-config",
+                  f'{config} resume-from="{run_dir}"'], run_dir, tmp_path, ray_tmpdir)
+    assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == [1, 2]
+    print(f"simulate's processes gone {seconds:.1f}s after SIGKILL")
+
+
+def test_sigkill_to_deploy_local_leaves_no_process_and_the_run_resumes(tiny_synthetic, tmp_path, ray_tmpdir):
+    out, work_dir = tmp_path / "out", tmp_path / "flower"
+    run_dir = out / "cut"
+    config = (f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1 node-timeout=300.0 '
+              'num-server-rounds=2')
+    command = mtf_grasp(["deploy-local", "--num-robots", "3", "--work-dir", str(work_dir), "--run-config",
+                         f'{config} run-name="cut"'], ray_tmpdir, tmp_path / "command.log")
+    try:
+        wait_for_checkpoint(run_dir, command)
+        seconds = kill_and_check(command, work_dir, ray_tmpdir, run_dir)
+    finally:
+        if command.poll() is None:
+            os.killpg(command.pid, signal.SIGKILL)
+    res = resume(["deploy-local", "--num-robots", "3", "--work-dir", str(tmp_path / "flower-resumed"),
+                  "--run-config", f'{config} resume-from="{run_dir}"'], run_dir, tmp_path, ray_tmpdir)
+    assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == [1, 2]
+    print(f"deploy-local's processes gone {seconds:.1f}s after SIGKILL")
+
+
+# ---------------------------------------------------------------- SIGTERM at any moment of a run
+
+# A one-round run of 2 robots; SIGTERM comes at a seeded random share of the full run's length, most
+# of them early (start-up is where most can go wrong, and each costs only its share), some in the
+# round, about one after the end. Each case costs about a third of a full run (20 cases with a full run
+# of 52 s: 9.8 minutes in all on 2 busy cores), so the suite takes the first 6 of the seeded draws and
+# MTF_GRASP_SIGTERM_MOMENTS=20 runs the whole drill.
+FULL = f'{SHORT} num-top=1 num-server-rounds=1'
+_rng = random.Random(20)
+SIGTERM_SHARES = sorted(round(1.1 * _rng.random() ** 2, 3)
+                        for _ in range(int(os.environ.get("MTF_GRASP_SIGTERM_MOMENTS", "6"))))
+
+
+@pytest.fixture(scope="module")
+def full_run_seconds(tiny_synthetic, tmp_path_factory) -> float:
+    """Seconds a whole short run takes here, from the command's start to its exit; it completes."""
+    tmp_path = tmp_path_factory.mktemp("full-run")
+    ray_tmp = Path(tempfile.mkdtemp(prefix="mtfray", dir="/tmp"))
+    out = tmp_path / "out"
+    started = time.monotonic()
+    command = mtf_grasp(["simulate", "--num-robots", "2", "--work-dir", str(tmp_path / "flower"), "--run-config",
+                         f'data-dir="{tiny_synthetic}" output-dir="{out}" run-name="full" {FULL}'],
+                        ray_tmp, tmp_path / "command.log")
+    try:
+        returncode = command.wait(timeout=START_TIMEOUT)
+    finally:
+        if command.poll() is None:
+            os.killpg(command.pid, signal.SIGKILL)
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert returncode == 0, (tmp_path / "command.log").read_text()[-3000:]
+    assert json.loads((out / "full" / "results.json").read_text())["status"] == "completed"
+    assert not (out / "full" / ".lock").exists()
+    return time.monotonic() - started
+
+
+@pytest.mark.parametrize("share", SIGTERM_SHARES, ids=[f"at-{s:.3f}" for s in SIGTERM_SHARES])
+def test_sigterm_at_any_moment_leaves_the_run_interrupted_or_completed_and_no_lock(
+        share, full_run_seconds, tiny_synthetic, tmp_path, ray_tmpdir):
+    out, work_dir = tmp_path / "out", tmp_path / "flower"
+    run_dir = out / "cut"
+    command = mtf_grasp(["simulate", "--num-robots", "2", "--work-dir", str(work_dir), "--run-config",
+                         f'data-dir="{tiny_synthetic}" output-dir="{out}" run-name="cut" {FULL}'],
+                        ray_tmpdir, tmp_path / "command.log")
+    try:
+        moment = time.monotonic() + share * full_run_seconds
+        while time.monotonic() < moment and command.poll() is None:
+            time.sleep(0.05)
+        if command.poll() is None:
+            command.send_signal(signal.SIGTERM)
+        returncode = command.wait(timeout=180)
+    finally:
+        if command.poll() is None:
+            os.killpg(command.pid, signal.SIGKILL)
+    output = (tmp_path / "command.log").read_text()
+    # -SIGTERM: the signal came before the command set its handler, when it had started nothing
+    assert returncode in (0, 128 + signal.SIGTERM, -signal.SIGTERM), output[-3000:]
+    assert processes_of_the_run(work_dir, ray_tmpdir) == []
+    assert not (run_dir / ".lock").exists(), output[-3000:]
+    results = run_dir / "results.json"
+    if returncode == 0:
+        assert json.loads(results.read_text())["status"] == "completed"
+    elif results.exists():
+        assert json.loads(results.read_text())["status"] in ("interrupted", "completed"), output[-3000:]
+    else:  # stopped before the ServerApp wrote anything: nothing to mark, nothing left to resume
+        assert not (run_dir / "checkpoint.pt").exists()
+    print(f"SIGTERM at {share:.3f} x {full_run_seconds:.0f}s: exit {returncode}, "
+          f"{json.loads(results.read_text())['status'] if results.exists() else 'no results.json'}")
