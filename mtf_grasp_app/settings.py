@@ -87,6 +87,9 @@ class RunSettings:
     synthetic_version: int = DEFAULT_GENERATOR_VERSION
     split: str = "image-wise"
     test_fraction: float = 0.1
+    folds: int = 0
+    fold: int = 0
+    objects: str = ""
     partitioning: str = "quantity"
     beta: float = 0.5
     alpha: float = 0.5
@@ -142,7 +145,8 @@ class RunSettings:
     def data(self) -> DataSpec:
         """The dataset, its preprocessing and its held-out split (what ``load_data`` takes)."""
         return DataSpec(self.dataset, self.data_dir, self.categories, self.image_size, self.crop_size, self.split,
-                        self.test_fraction, self.seed, self.synthetic_images, self.synthetic_version)
+                        self.test_fraction, self.seed, self.synthetic_images, self.synthetic_version,
+                        folds=self.folds, fold=self.fold, objects=self.objects)
 
     @property
     def partition(self) -> PartitionSpec:
@@ -271,6 +275,10 @@ def _check(s: RunSettings) -> None:
                                                f"generator's label versions), got {s.synthetic_version}")
     if not 0.0 < s.test_fraction < 1.0:
         raise ConfigError("test-fraction", f"must be in (0, 1), got {s.test_fraction}")
+    if s.folds == 1 or s.folds < 0:
+        raise ConfigError("folds", f"must be 0 (one split: split, test-fraction) or >= 2, got {s.folds}")
+    if not 0 <= s.fold < max(s.folds, 1):
+        raise ConfigError("fold", f"must be in [0, folds - 1] = [0, {max(s.folds, 1) - 1}], got {s.fold}")
     for key in ("lambda_dds", "lambda_dqs"):
         if getattr(s, key) < 0:
             raise ConfigError(key.replace("_", "-"), f"must be >= 0, got {getattr(s, key)}")
@@ -338,6 +346,8 @@ def check_data_paths(s: RunSettings) -> None:
         raise ConfigError("data-dir", f"folder {s.data_dir} does not exist")
     if s.categories and not Path(s.categories).expanduser().is_file():
         raise ConfigError("categories", f"file {s.categories} does not exist")
+    if s.objects and not Path(s.objects).expanduser().is_file():
+        raise ConfigError("objects", f"file {s.objects} does not exist")
 
 
 def _check_output_dir(output_dir: str) -> None:

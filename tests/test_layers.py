@@ -33,9 +33,11 @@ ALLOWED = {
 FORBIDDEN_PACKAGES = {"errors": {"flwr", "ray", "torch"}, "grasp": {"flwr", "ray"}, "data": {"flwr", "ray"},
                       "settings": {"torch"}, "strategies": {"torch"}}
 # the commands' shared helpers: the only command modules another command may import (evaluate: report --html
-# runs it on each run's model.pt, through its parser and run(); simulate: experiments runs it once per cell)
+# runs it on each run's model.pt, through its parser and run(); simulate: experiments runs it once per cell;
+# real_fewshot and train_central: experiments trains a real-fewshot grid's alone and central cells in process)
 COMMAND_HELPERS = {f"{APP}.commands.{name}" for name in ("processes", "flwr_cli", "run_folders", "options",
-                                                          "overlays", "ray_cluster", "evaluate", "simulate")}
+                                                          "overlays", "ray_cluster", "evaluate", "simulate",
+                                                          "real_fewshot", "train_central")}
 
 
 def layer_of(module: str) -> str | None:

@@ -13,7 +13,12 @@ Grids (every cell is one run of the app; ``--seeds K`` repeats each with seeds 0
 * ``topj``: mtf-avg at beta = 0.8 with j in {1, 2, 3} x (lambda_DDS, lambda_DQS) in {(1, 0),
   (0.5, 0.5), (0, 1)}; its j = 2, (0.5, 0.5) cell is the ``quantity`` grid's beta = 0.8 mtf-avg
   cell (same name, run once). Under quantity skew ``num-top`` is also the number of robots R1..Rj that
-  receive the beta share, so j changes the split as well as the tiers.
+  receive the beta share, so j changes the split as well as the tiers;
+* ``real-fewshot``: a few real images cross-validated by fold (``--folds K``, run-config ``folds`` / ``fold``):
+  {alone, fedavg, mtf-avg, mtf-nova, central} x {beta = 0.5, alpha = 0.5} x {scratch, pretrained with
+  ``--initial-model``} x fold; ``alone`` and ``central`` train in this process without Flower, with the
+  schedules :mod:`mtf_grasp_app.commands.real_fewshot` states. The data come from ``--data-dir``,
+  ``--categories`` and ``--objects`` (Cornell's layout; folds by object unless ``--fold-by image``).
 
 Every cell writes ``DIR/<cell>/results.json`` (the ServerApp's, run-config ``output-dir`` = DIR,
 ``run-name`` = the cell) and ``DIR/<cell>/cell.json`` (run config, Flower's final status, wall
@@ -52,7 +57,7 @@ from typing import Any
 
 from flwr.common import log
 
-from mtf_grasp_app.commands import ray_cluster
+from mtf_grasp_app.commands import ray_cluster, real_fewshot
 from mtf_grasp_app.commands import simulate as simulate_command
 from mtf_grasp_app.commands.options import read_run_config_args
 from mtf_grasp_app.commands.processes import Interrupted, stop_on_signals
@@ -63,7 +68,7 @@ from mtf_grasp_app.settings import RunSettings, load_settings
 __all__ = ["GRIDS", "DEFAULT_PROFILE", "PAPER_NUM_TOP", "PAPER_LAMBDAS", "Cell", "grid_cells", "cell_state",
            "load_profile", "prepare_data", "robot_cpus", "select_cells", "run_grid", "configure_parser", "run"]
 
-GRIDS = ("quantity", "class", "robots", "topj")
+GRIDS = ("quantity", "class", "robots", "topj", "real-fewshot")
 DEFAULT_PROFILE = Path(__file__).resolve().parents[2] / "conf" / "laptop.toml"
 
 QUANTITY_BETAS = (0.5, 0.6, 0.7, 0.8)
@@ -89,11 +94,15 @@ class Cell:
         Folder name under the grid's output folder; tells the run config (never the grid), so
         grids that share a run share its folder.
     overrides : dict
-        The run-config keys that make this cell (strategy, partitioning, skew, j, lambdas, seed).
+        The run-config keys that make this cell (strategy, partitioning, skew, j, lambdas, seed; fold).
+    trainer : str
+        ``"flower"``: a Flower simulation; ``"alone"`` or ``"central"``: trained in this process
+        (:func:`mtf_grasp_app.commands.real_fewshot.run_in_process`).
     """
 
     name: str
     overrides: dict[str, object] = field(hash=False)
+    trainer: str = "flower"
 
 
 def _fmt(value: float) -> str:
@@ -122,19 +131,44 @@ def _cell(strategy: str, seed: int, partitioning: str, beta: float | None = None
     return Cell(f"{setting}-{strategy}-s{seed}", overrides)
 
 
-def grid_cells(grid: str, seeds: int | Sequence[int]) -> list[Cell]:
+def _fewshot_cells(seed: int, folds: int, initial_model: str) -> list[Cell]:
+    """One seed's ``real-fewshot`` cells: fold-major, then start, partitioning and method."""
+    starts = [("scratch", {})] + ([("pretrained", {"initial-model": initial_model})] if initial_model else [])
+    cells: list[Cell] = []
+    for fold in range(folds):
+        for start, start_keys in starts:
+            common = {"folds": folds, "fold": fold, "seed": seed, **start_keys}
+            for partitioning, skew in real_fewshot.REAL_FEWSHOT_SETTINGS:
+                skew_key, label = ("beta", "b") if partitioning == "quantity" else ("alpha", "a")
+                keys = {**common, "partitioning": partitioning, skew_key: skew}
+                setting = f"{partitioning}-{label}{_fmt(skew)}-{start}-f{fold}"
+                cells.append(Cell(f"{setting}-alone-s{seed}", keys, trainer="alone"))
+                cells += [Cell(f"{setting}-{m}-s{seed}", {**keys, "strategy": m,
+                                                          **(real_fewshot.NOVA_OPTIMIZER if m == "mtf-nova" else {})})
+                          for m in real_fewshot.FLOWER_METHODS]
+            cells.append(Cell(f"all-{start}-f{fold}-central-s{seed}", common, trainer="central"))
+    return cells
+
+
+def grid_cells(grid: str, seeds: int | Sequence[int], folds: int = 0, initial_model: str = "") -> list[Cell]:
     """The cells of ``grid`` for ``seeds`` (a count K meaning seeds 0 .. K-1, or explicit seeds).
 
-    Cells are ordered seed-major, so an interrupted grid has whole seeds done first.
+    Cells are ordered seed-major, so an interrupted grid has whole seeds done first. ``folds`` and
+    ``initial_model`` (the ``pretrained`` start) shape the ``real-fewshot`` grid only, which needs
+    ``folds`` >= 2.
     """
     if grid not in GRIDS:
         raise ValueError(f"unknown grid {grid!r}; expected one of {', '.join(GRIDS)}")
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     if not seed_list:
         raise ArgumentError("at least one seed is needed (--seeds K with K >= 1)")
+    if grid == "real-fewshot" and folds < 2:
+        raise ArgumentError(f"grid real-fewshot cross-validates: --folds K with K >= 2, got {folds}")
     cells: list[Cell] = []
     for seed in seed_list:
-        if grid == "quantity":
+        if grid == "real-fewshot":
+            cells += _fewshot_cells(seed, folds, initial_model)
+        elif grid == "quantity":
             cells += [_cell(s, seed, "quantity", beta=b) for b in QUANTITY_BETAS for s in QUANTITY_STRATEGIES]
         elif grid == "class":
             cells += [_cell(s, seed, "iid") for s in CLASS_STRATEGIES]
@@ -332,11 +366,14 @@ def _run_cell(label: str, cell: Cell, state: str, row: dict[str, Any], out: Path
         log(logging.INFO, "%s: running (Flower's stream: %s)", label, folder / "flower" / "flwr-run.log")
     started = time.monotonic()
     try:
-        status, _ = simulate_fn(run_config, work_dir=folder / "flower", **options)
+        if cell.trainer == "flower":
+            status, _ = simulate_fn(run_config, work_dir=folder / "flower", **options)
+        else:
+            status = real_fewshot.run_in_process(cell.trainer, run_config, folder, options["num_robots"])
     except Exception as err:  # one broken cell must not stop the grid
         status = f"error: {type(err).__name__}: {err}"
     seconds = time.monotonic() - started
-    completed = cell_state(out, cell) == "completed" and status == "finished:completed"
+    completed = cell_state(out, cell) == "completed" and status in ("finished:completed", real_fewshot.COMPLETED)
     row.update({"outcome": "completed" if completed else "failed", "seconds": round(seconds, 1),
                 "flower-status": status})
     record = {"cell": cell.name, "run-config": run_config, "flower-status": status,
@@ -408,14 +445,46 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parallel", type=int, default=1, metavar="K",
                         help="run up to K cells at once on the Ray cluster, each its own simulation; each robot "
                              "then reserves K x --cpus-per-robot CPUs (default 1: one cell after the other)")
+    fewshot = parser.add_argument_group("real-fewshot grid", "a few real images in Cornell's layout, cross-validated")
+    fewshot.add_argument("--data-dir", type=Path, default=None, metavar="DIR", help="the images (dataset cornell)")
+    fewshot.add_argument("--categories", type=Path, default=None, metavar="CSV",
+                         help="each image's class (sample_id,category), e.g. the paper's 7 classes")
+    fewshot.add_argument("--objects", type=Path, default=None, metavar="Z_TXT",
+                         help="Cornell's z.txt of each image's object (default: DIR/z.txt)")
+    fewshot.add_argument("--folds", type=int, default=0, metavar="K", help="K-fold cross-validation (K >= 2)")
+    fewshot.add_argument("--fold-by", choices=("object", "image"), default="object",
+                         help="what one fold keeps together: every view of an object (default) or nothing")
+    fewshot.add_argument("--initial-model", type=Path, default=None, metavar="PATH",
+                         help="also run every cell from this pre-trained model (the 'pretrained' start)")
+
+
+def _fewshot_run_config(args: argparse.Namespace) -> dict[str, object]:
+    """The run-config keys of the ``real-fewshot`` flags (refused with any other grid)."""
+    flags = {"--data-dir": args.data_dir, "--categories": args.categories, "--objects": args.objects,
+             "--folds": args.folds or None, "--initial-model": args.initial_model}
+    if args.grid != "real-fewshot":
+        given = [flag for flag, value in flags.items() if value is not None]
+        if given:
+            raise ArgumentError(f"{', '.join(given)} only apply to --grid real-fewshot")
+        return {}
+    if args.data_dir is None:
+        raise ArgumentError("--grid real-fewshot needs --data-dir (the images, in Cornell's layout)")
+    config: dict[str, object] = {"dataset": "cornell", "data-dir": str(args.data_dir.expanduser().resolve()),
+                                 "split": "object-wise" if args.fold_by == "object" else "image-wise"}
+    for key, path in (("categories", args.categories), ("objects", args.objects)):
+        if path is not None:
+            config[key] = str(path.expanduser().resolve())
+    return config
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the grid; exit status 1 if any cell failed."""
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    cells = select_cells(grid_cells(args.grid, seeds), args.cells)
+    fewshot = _fewshot_run_config(args)
+    initial_model = str(args.initial_model.expanduser().resolve()) if args.initial_model else ""
+    cells = select_cells(grid_cells(args.grid, seeds, args.folds, initial_model), args.cells)
     profile = load_profile(args.profile)
-    extra = read_run_config_args(args.run_config)
+    extra = {**read_run_config_args(args.run_config), **fewshot}
     out = Path(args.out).expanduser().resolve()
     for flag, value in (("--num-robots", args.num_robots), ("--cpus-per-robot", args.cpus_per_robot)):
         if value < 1:

@@ -49,9 +49,9 @@ import torch
 from flwr.common import log
 
 from mtf_grasp_app.commands.options import add_run_config_option, add_setting_options, settings_from_args
-from mtf_grasp_app.data.categories import object_ids_from_z_txt
 from mtf_grasp_app.data.dataset import GraspDataset
 from mtf_grasp_app.data.loading import DataSplits, load_data
+from mtf_grasp_app.data.loading import fold_object_ids as data_fold_object_ids
 from mtf_grasp_app.data.preprocess import PreparedArrays
 from mtf_grasp_app.data.splits import FOLD_BY, fold_indices
 from mtf_grasp_app.federation.initial_model import load_initial_model, model_file_fields
@@ -316,16 +316,8 @@ def _all_images(data: DataSplits) -> PreparedArrays:
 
 
 def fold_object_ids(settings: RunSettings, images: PreparedArrays) -> list[str]:
-    """Each image's object: from the ``categories`` file when it is Cornell's ``z.txt``, else as the reader set it.
-
-    The reader takes objects from ``data-dir/z.txt``; a ``z.txt`` given as ``categories`` elsewhere (as in
-    Cornell's own layout, one per sub-folder) names them too. An image it does not list is its own object.
-    """
-    categories = Path(settings.categories).expanduser() if settings.categories else None
-    if categories is not None and categories.suffix.lower() == ".txt" and settings.dataset in ("synthetic", "cornell"):
-        objects = object_ids_from_z_txt(categories)
-        return [objects.get(sample, own) for sample, own in zip(images.sample_ids, images.object_ids, strict=True)]
-    return list(images.object_ids)
+    """Each image's object, as federated folds take it (:func:`mtf_grasp_app.data.loading.fold_object_ids`)."""
+    return data_fold_object_ids(settings.data, images)
 
 
 def cross_validate(settings: RunSettings, folds: int, fold_by: str = "image", schedule: CentralSchedule | None = None,

@@ -34,19 +34,27 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from mtf_grasp_app.data.categories import PAPER_CLASSES, assign_categories, categories_from_z_txt, read_categories_csv
+import numpy as np
+
+from mtf_grasp_app.data.categories import (
+    PAPER_CLASSES,
+    assign_categories,
+    categories_from_z_txt,
+    object_ids_from_z_txt,
+    read_categories_csv,
+)
 from mtf_grasp_app.data.cornell import read_cornell
 from mtf_grasp_app.data.folder import read_folder
 from mtf_grasp_app.data.jacquard import read_jacquard
 from mtf_grasp_app.data.preprocess import PreparedArrays, prepare
 from mtf_grasp_app.data.samples import SampleFiles
 from mtf_grasp_app.data.specs import DATASETS, DataSpec
-from mtf_grasp_app.data.splits import SPLITS, split_indices
+from mtf_grasp_app.data.splits import SPLITS, fold_indices, split_indices
 from mtf_grasp_app.data.synthetic import ensure_synthetic
 from mtf_grasp_app.errors import DataError
 
 __all__ = ["DATASETS", "DataSpec", "DataSplits", "clear_loaded", "dataset_categories", "dataset_records",
-           "load_data"]
+           "fold_object_ids", "fold_unit", "held_out_indices", "load_data"]
 
 logger = logging.getLogger(__name__)
 
@@ -223,7 +231,7 @@ def _load_resolved(spec: DataSpec) -> DataSplits:
         crop_size=spec.input_crop_size,
         categories=labels,
     )
-    train_idx, test_idx = split_indices(spec.split, prepared.object_ids, spec.test_fraction, spec.seed)
+    train_idx, test_idx = held_out_indices(spec, prepared)
     train, test = prepared.subset(train_idx), prepared.subset(test_idx)
     data = DataSplits(
         train=train,
@@ -233,6 +241,57 @@ def _load_resolved(spec: DataSpec) -> DataSplits:
         dataset=spec.dataset,
         source=root,
     )
+    protocol = f"fold {spec.fold + 1} of {spec.folds} by {fold_unit(spec)}" if spec.folds else spec.split
     logger.info("%s data %s: %d train / %d test (%s), %d categories from %s", spec.dataset, root, len(train),
-                len(test), spec.split, len(data.classes), label_source)
+                len(test), protocol, len(data.classes), label_source)
     return data
+
+
+def fold_unit(spec: DataSpec) -> str:
+    """What a fold of ``spec`` keeps together (:data:`~.splits.FOLD_BY`): ``object`` for object-wise splits."""
+    return "object" if spec.split == "object-wise" else "image"
+
+
+def fold_object_ids(spec: DataSpec, images: PreparedArrays) -> list[str]:
+    """Each image's object: from ``objects`` or a ``categories`` z.txt when given, else as the reader set it.
+
+    The Cornell reader takes objects from ``data-dir/z.txt``; a ``z.txt`` named as ``objects``, or as
+    ``categories`` elsewhere (as in Cornell's own layout, one per sub-folder), names them too. An image
+    the file does not list is its own object.
+    """
+    z_txt = Path(spec.objects).expanduser() if spec.objects else None
+    categories = Path(spec.categories).expanduser() if spec.categories else None
+    if z_txt is None and categories is not None and categories.suffix.lower() == ".txt":
+        z_txt = categories
+    if z_txt is not None and spec.dataset in ("synthetic", "cornell"):
+        objects = object_ids_from_z_txt(z_txt)
+        return [objects.get(sample, own) for sample, own in zip(images.sample_ids, images.object_ids, strict=True)]
+    return list(images.object_ids)
+
+
+def held_out_indices(spec: DataSpec, images: PreparedArrays) -> tuple[np.ndarray, np.ndarray]:
+    """``(train_idx, test_idx)`` of ``images``: ``spec``'s split, or with ``folds`` its fold ``fold`` as test set.
+
+    Fold ``k``'s test set is :func:`~.splits.fold_indices` part ``k`` (by image or by object, :func:`fold_unit`,
+    objects from :func:`fold_object_ids`); the training set is every other image, so the robots' shares of it
+    never hold a test image.
+
+    Raises
+    ------
+    DataError
+        Object-wise folds where no image has an object of its own (no z.txt), or more folds than images
+        (objects).
+    """
+    if not spec.folds:
+        return split_indices(spec.split, images.object_ids, spec.test_fraction, spec.seed)
+    unit = fold_unit(spec)
+    object_ids = fold_object_ids(spec, images)
+    if unit == "object" and object_ids == list(images.sample_ids):
+        raise DataError("object-wise folds need each image's object: put Cornell's z.txt in data-dir or name it "
+                        "as run-config objects (or categories)")
+    try:
+        parts = fold_indices(unit, object_ids, spec.folds, spec.seed)
+    except ValueError as err:
+        raise DataError(f"run-config folds = {spec.folds}: {err}") from err
+    test_idx = parts[spec.fold]
+    return np.setdiff1d(np.arange(len(images)), test_idx).astype(np.int64), test_idx

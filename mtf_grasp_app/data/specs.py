@@ -70,6 +70,16 @@ class DataSpec:
     synthetic_version : int
         Generator version of the built-in set's labels (:data:`GENERATOR_VERSIONS`); a ``data_dir``
         set has its own.
+    folds : int
+        K-fold cross-validation instead of ``split`` / ``test_fraction``'s one split: 0 (off) or K >= 2. The
+        whole dataset is cut into K folds (:func:`~.splits.fold_indices`, by image for ``split="image-wise"``,
+        by object for ``"object-wise"``, shuffled with ``seed``); fold ``fold`` is the test set and the other
+        folds are the training set the robots share.
+    fold : int
+        Which fold is held out (0-based, below ``folds``).
+    objects : str
+        Cornell ``z.txt`` naming each image's object (empty: ``data_dir/z.txt``, or ``categories`` when it is
+        a ``z.txt``); what object-wise folds keep together.
     """
 
     dataset: str
@@ -82,6 +92,9 @@ class DataSpec:
     seed: int
     synthetic_images: int = DEFAULT_IMAGES
     synthetic_version: int = DEFAULT_GENERATOR_VERSION
+    folds: int = 0
+    fold: int = 0
+    objects: str = ""
 
     @property
     def input_crop_size(self) -> int | None:
@@ -109,6 +122,7 @@ class DataSpec:
 
         builtin = self.builtin_synthetic
         return dataclasses.replace(self, data_dir=resolve(self.data_dir), categories=resolve(self.categories),
+                                   objects=resolve(self.objects),
                                    synthetic_images=self.synthetic_images if builtin else DEFAULT_IMAGES,
                                    synthetic_version=self.synthetic_version if builtin else DEFAULT_GENERATOR_VERSION)
 

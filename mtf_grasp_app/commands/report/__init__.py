@@ -27,6 +27,10 @@ per cell; any folder of runs works) and writes into ``--out`` (default ``DIR/rep
   ``model.pt`` and test split; a line says why when the model or the data are not there) and its run
   config. Every string of a results file is escaped (:mod:`.html`).
 
+Runs of a cross-validation (run-config ``folds``, the ``real-fewshot`` grid) enter their own table instead
+(:mod:`.folds`): per partitioning, start and method the pooled ``k/n`` over folds and seeds with its Wilson
+interval, the mean over folds with its t interval, and MTF-Grasp minus FedAvg paired by fold and seed.
+
 Only runs whose status is ``completed`` enter the tables and plots; the CSV lists them all.
 The figures are computed in :mod:`.tables` and drawn in :mod:`.plots`; this module is the command.
 """
@@ -36,6 +40,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from mtf_grasp_app.commands.report.folds import is_fold_run, table_fold_gains, table_real_fewshot
 from mtf_grasp_app.commands.report.html import HTML_FILE, write_html
 from mtf_grasp_app.commands.report.plots import PAPER_SPLITS, plot_accuracy, plot_bytes, plot_partitions
 from mtf_grasp_app.commands.report.tables import (
@@ -118,12 +123,14 @@ def write_report(root: Path, out: Path, plots: bool = True, partition_plot: bool
     writes ``report.html`` too (:func:`~mtf_grasp_app.commands.report.html.write_html`), with the
     ``worst`` worst held-out images of each run that has a ``model.pt``.
     """
-    runs = load_results(root)
+    all_runs = load_results(root)
     out.mkdir(parents=True, exist_ok=True)
-    written = {"csv": write_csv(runs, out / "cells.csv")}
+    written = {"csv": write_csv(all_runs, out / "cells.csv")}
+    folds = [r for r in all_runs if is_fold_run(r)]  # cross-validated runs: their own tables below
+    runs = [r for r in all_runs if not is_fold_run(r)]
     done = completed(runs)
     figures = _write_figures(done, out, partition_plot, all_partitions) if plots and done else {}
-    sections = ["# MTF-Grasp experiments: report", "", f"Source: `{root}`", "", run_summary(runs), "",
+    sections = ["# MTF-Grasp experiments: report", "", f"Source: `{root}`", "", run_summary(all_runs), "",
                 "Entries: final grasp accuracy (%) of the global model on the held-out test set, mean ± the "
                 "half-width of the 95% t interval over seeds (t(n-1)·s/√n, s the sample std; one seed: no "
                 "interval), then (seeds×test images per run), or (n=seeds) where the runs did not record their "
@@ -134,7 +141,9 @@ def write_report(root: Path, out: Path, plots: bool = True, partition_plot: bool
                          ("Table III — low-level robots' local models", table_robots(runs)),
                          ("Table IV — IID and class non-IID α", table_class(runs)),
                          ("Top-level robots j and λ_DDS / λ_DQS (MTF-Grasp-Avg)", table_topj(runs)),
-                         ("Multi-tier minus vanilla, paired by seed (accuracy points)", table_gains(runs))):
+                         ("Multi-tier minus vanilla, paired by seed (accuracy points)", table_gains(runs)),
+                         ("Real images, cross-validated by fold: accuracy per method", table_real_fewshot(folds)),
+                         ("Multi-tier minus vanilla, paired by fold and seed", table_fold_gains(folds))):
         if table:
             sections += [f"## {title}", "", table, ""]
     for name, figure in figures.items():
