@@ -168,6 +168,7 @@ def test_a_deployment_whose_superexec_dies_fails_at_once(tiny_synthetic, tmp_pat
 
 SHORT = 'top-epochs=1 low-epochs=1 image-size=32 evaluate-robots=false'
 GONE_TIMEOUT = 90.0  # seconds for a killed command's processes to be gone, on a loaded 2-core machine
+KILLED_RUN_ROUNDS = 4  # rounds of a run killed after its first
 
 
 def processes_of_the_run(work_dir: Path, ray_tmpdir: Path) -> list[str]:
@@ -228,7 +229,8 @@ def wait_for_checkpoint(run_dir: Path, command: subprocess.Popen) -> None:
 def test_sigkill_to_simulate_leaves_no_process_and_the_run_resumes(tiny_synthetic, tmp_path, ray_tmpdir):
     out, work_dir = tmp_path / "out", tmp_path / "flower"
     run_dir = out / "cut"
-    config = f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1 num-server-rounds=2'
+    # four rounds: the kill comes after round 1, and rounds 2-4 outlast the watchdog's stop even on tiny data
+    config = f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1 num-server-rounds={KILLED_RUN_ROUNDS}'
     command = mtf_grasp(["simulate", "--num-robots", "3", "--work-dir", str(work_dir), "--run-config",
                          f'{config} run-name="cut"'], ray_tmpdir, tmp_path / "command.log")
     try:
@@ -239,7 +241,7 @@ def test_sigkill_to_simulate_leaves_no_process_and_the_run_resumes(tiny_syntheti
             os.killpg(command.pid, signal.SIGKILL)
     res = resume(["simulate", "--num-robots", "3", "--work-dir", str(tmp_path / "flower-resumed"), "--run-config",
                   f'{config} resume-from="{run_dir}"'], run_dir, tmp_path, ray_tmpdir)
-    assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == [1, 2]
+    assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == list(range(1, KILLED_RUN_ROUNDS + 1))
     print(f"simulate's processes gone {seconds:.1f}s after SIGKILL")
 
 
@@ -247,7 +249,7 @@ def test_sigkill_to_deploy_local_leaves_no_process_and_the_run_resumes(tiny_synt
     out, work_dir = tmp_path / "out", tmp_path / "flower"
     run_dir = out / "cut"
     config = (f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1 node-timeout=300.0 '
-              'num-server-rounds=2')
+              f'num-server-rounds={KILLED_RUN_ROUNDS}')
     command = mtf_grasp(["deploy-local", "--num-robots", "3", "--work-dir", str(work_dir), "--run-config",
                          f'{config} run-name="cut"'], ray_tmpdir, tmp_path / "command.log")
     try:
@@ -258,7 +260,7 @@ def test_sigkill_to_deploy_local_leaves_no_process_and_the_run_resumes(tiny_synt
             os.killpg(command.pid, signal.SIGKILL)
     res = resume(["deploy-local", "--num-robots", "3", "--work-dir", str(tmp_path / "flower-resumed"),
                   "--run-config", f'{config} resume-from="{run_dir}"'], run_dir, tmp_path, ray_tmpdir)
-    assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == [1, 2]
+    assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == list(range(1, KILLED_RUN_ROUNDS + 1))
     print(f"deploy-local's processes gone {seconds:.1f}s after SIGKILL")
 
 
