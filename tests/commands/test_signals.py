@@ -226,31 +226,15 @@ def wait_for_checkpoint(run_dir: Path, command: subprocess.Popen) -> None:
     time.sleep(1.0)  # the checkpoint's write is atomic (a rename): done once it is there
 
 
-def test_sigkill_to_simulate_leaves_no_process_and_the_run_resumes(tiny_synthetic, tmp_path, ray_tmpdir):
+@pytest.mark.parametrize("command_name, extra", [("simulate", ""), ("deploy-local", " node-timeout=300.0")],
+                         ids=["simulate", "deploy-local"])
+def test_sigkill_leaves_no_process_and_the_run_resumes(command_name, extra, tiny_synthetic, tmp_path, ray_tmpdir):
     out, work_dir = tmp_path / "out", tmp_path / "flower"
     run_dir = out / "cut"
     # four rounds: the kill comes after round 1, and rounds 2-4 outlast the watchdog's stop even on tiny data
-    config = f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1 num-server-rounds={KILLED_RUN_ROUNDS}'
-    command = mtf_grasp(["simulate", "--num-robots", "3", "--work-dir", str(work_dir), "--run-config",
-                         f'{config} run-name="cut"'], ray_tmpdir, tmp_path / "command.log")
-    try:
-        wait_for_checkpoint(run_dir, command)
-        seconds = kill_and_check(command, work_dir, ray_tmpdir, run_dir)
-    finally:
-        if command.poll() is None:
-            os.killpg(command.pid, signal.SIGKILL)
-    res = resume(["simulate", "--num-robots", "3", "--work-dir", str(tmp_path / "flower-resumed"), "--run-config",
-                  f'{config} resume-from="{run_dir}"'], run_dir, tmp_path, ray_tmpdir)
-    assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == list(range(1, KILLED_RUN_ROUNDS + 1))
-    print(f"simulate's processes gone {seconds:.1f}s after SIGKILL")
-
-
-def test_sigkill_to_deploy_local_leaves_no_process_and_the_run_resumes(tiny_synthetic, tmp_path, ray_tmpdir):
-    out, work_dir = tmp_path / "out", tmp_path / "flower"
-    run_dir = out / "cut"
-    config = (f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1 node-timeout=300.0 '
+    config = (f'data-dir="{tiny_synthetic}" output-dir="{out}" {SHORT} num-top=1{extra} '
               f'num-server-rounds={KILLED_RUN_ROUNDS}')
-    command = mtf_grasp(["deploy-local", "--num-robots", "3", "--work-dir", str(work_dir), "--run-config",
+    command = mtf_grasp([command_name, "--num-robots", "3", "--work-dir", str(work_dir), "--run-config",
                          f'{config} run-name="cut"'], ray_tmpdir, tmp_path / "command.log")
     try:
         wait_for_checkpoint(run_dir, command)
@@ -258,10 +242,10 @@ def test_sigkill_to_deploy_local_leaves_no_process_and_the_run_resumes(tiny_synt
     finally:
         if command.poll() is None:
             os.killpg(command.pid, signal.SIGKILL)
-    res = resume(["deploy-local", "--num-robots", "3", "--work-dir", str(tmp_path / "flower-resumed"),
+    res = resume([command_name, "--num-robots", "3", "--work-dir", str(tmp_path / "flower-resumed"),
                   "--run-config", f'{config} resume-from="{run_dir}"'], run_dir, tmp_path, ray_tmpdir)
     assert res["status"] == "completed" and [r["round"] for r in res["rounds"]] == list(range(1, KILLED_RUN_ROUNDS + 1))
-    print(f"deploy-local's processes gone {seconds:.1f}s after SIGKILL")
+    print(f"{command_name}'s processes gone {seconds:.1f}s after SIGKILL")
 
 
 # ---------------------------------------------------------------- SIGTERM at any moment of a run
